@@ -44,8 +44,10 @@ def synthesize_all(p: MaglevParams = NOMINAL, timeout_s: float = 60.0) -> dict:
     return out
 
 
-def save_artefact(designs: dict, path: Path = ARTEFACT) -> None:
-    arrays = {"version": np.array(ARTEFACT_VERSION), "Ts_s": np.array(TS_S)}
+def save_artefact(designs: dict, threshold: float, latency_budget_s: float,
+                  path: Path = ARTEFACT) -> None:
+    arrays = {"version": np.array(ARTEFACT_VERSION), "Ts_s": np.array(TS_S),
+              "threshold": np.array(threshold), "latency_budget_s": np.array(latency_budget_s)}
     for name, (K, gam, w) in designs.items():
         for m in "ABCD":
             arrays[f"{name}_{m}"] = getattr(K, m)
@@ -53,6 +55,18 @@ def save_artefact(designs: dict, path: Path = ARTEFACT) -> None:
         arrays[f"{name}_weights"] = np.array([w.ws_gain, w.ws_pole, w.wt_gain, w.wt_zero1, w.wt_zero2])
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savez(path, **arrays)
+
+
+def load_threshold(path: Path = ARTEFACT) -> float:
+    """The calibrated detector threshold J_th (7) stored with the controllers by ``gimc design``."""
+    with np.load(path) as z:
+        return float(z["threshold"])
+
+
+def load_latency_budget(path: Path = ARTEFACT) -> float:
+    """The loop-latency budget (s) found by the timing model (``gimc_ros.calibration``)."""
+    with np.load(path) as z:
+        return float(z["latency_budget_s"])
 
 
 def load_artefact(path: Path = ARTEFACT) -> dict:

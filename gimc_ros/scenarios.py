@@ -24,6 +24,7 @@ from .stepper import GimcStepper, LtiStepper
 
 CONTROLLERS = ("K0", "K", "GIMC", "GIMC_detector")
 STEP_M = 1e-3
+OSCILLATION_RMS_M = 10e-6
 
 
 @dataclass
@@ -64,7 +65,7 @@ class Trace:
 
 
 def make_controller(name: str, design: GimcDesign, threshold: float, rule: str = "latched",
-                    ramp_s: float = 0.0):
+                    ramp_s: float = 0.1):
     if name == "K0":
         return LtiStepper(design, "k0")
     if name == "K":
@@ -78,7 +79,8 @@ def make_controller(name: str, design: GimcDesign, threshold: float, rule: str =
 
 def simulate(design: GimcDesign, controller: str, scenario: Scenario, threshold: float,
              latency_s: float = 0.0, noise_std_m: float = 2e-6, seed: int = 1,
-             rule: str = "latched", ramp_s: float = 0.0, step_m: float = STEP_M) -> Trace:
+             rule: str = "latched", ramp_s: float = 0.1, step_m: float = STEP_M,
+             step_back_s: float | None = None) -> Trace:
     """Closed loop: sample, step the controller, queue the command ``latency_s`` later (the
     timing model of the ROS service), integrate one sample."""
     sim = MaglevSimulator(SimConfig(params=design.params, noise_std_m=noise_std_m, seed=seed))
@@ -95,6 +97,8 @@ def simulate(design: GimcDesign, controller: str, scenario: Scenario, threshold:
             setattr(sim, faults[fi][1], faults[fi][2])
             fi += 1
         ref = step_m if scenario.step_time_s is not None and t >= scenario.step_time_s else 0.0
+        if step_back_s is not None and t >= step_back_s:
+            ref = 0.0
         res = ctl.step(sim.measure(), ref)
         sim.command(res.current_A, latency_s)
         out["t"][k] = t
@@ -124,6 +128,8 @@ def metrics(tr: Trace, scenario: Scenario, step_m: float = STEP_M) -> dict:
         "iae": float(np.sum(np.abs(err)) * TS_S),
         "max_abs_deviation_m": float(np.max(np.abs(err))),
         "final_rms_error_m": final_rms,
+        # sustained oscillation: RMS error over the last 0.3 s above 10 um (noise alone gives ~2 um)
+        "oscillating": bool(final_rms > OSCILLATION_RMS_M),
         "peak_abs_r": float(np.max(np.abs(tr.r))),
         "switch_times_s": [float(tr.t_s[i]) for i in np.flatnonzero(np.diff(tr.switch.astype(int)) == 1) + 1]
         + ([0.0] if tr.switch[0] else []),

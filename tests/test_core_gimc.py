@@ -1,0 +1,138 @@
+"""GIMC structure (2)-(5), (17)-(19): factorisations, Q, residual, switch, real-time stepper."""
+import math
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from gimc_ros.design import GimcDesign, load_threshold
+from gimc_ros.detector import Switch
+from gimc_ros.stepper import GimcStepper
+
+W = np.logspace(-1, np.log10(np.pi * 1000 * 0.99), 600)
+#: L_k = 0 (the default: K0 is stable) and a placed L_k, so (18) is exercised with V~ != I
+LK_CASES = [None, np.exp(np.array([-300.0, -400.0]) * 1e-3)]
+
+
+@pytest.fixture(scope="module", params=[0, 1], ids=["Lk=0", "Lk=placed"])
+def design(request):
+    return GimcDesign.build(k0_poles_z=LK_CASES[request.param])
+
+
+def _rel_err(a, b):
+    return float(np.max(np.abs(a - b) / np.abs(b)))
+
+
+def test_switch_on_y_to_u_is_K(design):
+    st = GimcStepper(design, 1.0, mode="k")
+    yu = st.linear_map(1.0).freqresp(W)[:, 0, 0]
+    assert _rel_err(yu, -design.k.freqresp(W)[:, 0, 0]) <= 1e-6  # u = K e, e = -y
+
+
+def test_switch_off_y_to_u_is_K0(design):
+    st = GimcStepper(design, 1.0, mode="k0")
+    yu = st.linear_map(0.0).freqresp(W)[:, 0, 0]
+    assert _rel_err(yu, -design.k0.freqresp(W)[:, 0, 0]) <= 1e-6
+
+
+def test_q_is_stable_and_factorisations_are_stable(design):
+    assert design.q.is_stable()
+    assert max(abs(np.linalg.eigvals(design.plant.A + design.L @ design.plant.C))) < 1
+    assert max(abs(np.linalg.eigvals(design.k0.A + design.Lk @ design.k0.C))) < 1
+    # (3): det(V~(inf) - Q(inf) N~(inf)) = 1 - D_Q * 0 != 0 for the strictly proper ZOH plant
+    assert np.all(design.plant.D == 0)
+
+
+def test_coprime_factors_reproduce_the_plant(design):
+    """G = M~^-1 N~ (17) on the grid."""
+    G, L = design.plant, design.L
+    z = np.exp(1j * W * G.dt)
+    Ah = G.A + L @ G.C
+    for zi, g in zip(z[::50], G.freqresp(W[::50])[:, 0, 0]):
+        R = np.linalg.inv(zi * np.eye(2) - Ah)
+        N = (G.C @ R @ G.B)[0, 0]
+        M = 1 + (G.C @ R @ L)[0, 0]
+        assert N / M == pytest.approx(g, rel=1e-9)
+
+
+@pytest.mark.parametrize("mode", ["k0", "k", "auto"])
+def test_residual_is_zero_on_the_linear_nominal_zoh_plant(design, mode):
+    G = design.plant
+    st = GimcStepper(design, 1e-12, mode=mode, rule="memoryless")
+    x = np.zeros(2)
+    X, I = design.params.gap_op_m, design.params.current_op_A
+    fmax = ymax = 0.0
+    for k in range(1500):
+        y = float((G.C @ x)[0])
+        res = st.step(X + y, 1e-3 if k >= 100 else 0.0)
+        fmax, ymax = max(fmax, abs(res.residual_f)), max(ymax, abs(y))
+        x = G.A @ x + G.B[:, 0] * (res.current_A - I)
+    assert ymax > 0.9e-3  # the step really moved the plant
+    assert fmax < 1e-12 * 1e3 * ymax  # zero to rounding
+    assert st.switch.switches == 0
+
+
+def test_step_allocates_nothing():
+    st = GimcStepper(GimcDesign.build(), load_threshold())
+    rng = np.random.default_rng(0)
+    gaps = (5e-3 + 2e-6 * rng.standard_normal(3000)).tolist()
+    warm, hot = gaps[:1000], gaps[1000:]
+    for g in warm:
+        st.step(g, 1e-3)
+    tracemalloc.start()
+    base = tracemalloc.get_traced_memory()[0]
+    tracemalloc.reset_peak()
+    for g in hot:
+        st.step(g, 1e-3)
+    cur, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    # no array per step: a leak of one 8-byte float per step would already be 16 kB
+    assert cur - base < 512 and peak - base < 2048
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf"), -1e-3, 0.5])
+def test_bad_measurement_is_not_fed_to_the_states(bad):
+    st = GimcStepper(GimcDesign.build(), load_threshold())
+    for _ in range(50):
+        st.step(5.01e-3, 0.0)
+    before = st.state
+    held = st.result.current_A
+    res = st.step(bad, 0.0)
+    assert not res.valid and res.current_A == held and st.bad_measurements == 1
+    assert np.array_equal(st.state, before)
+    assert math.isfinite(st.step(5.01e-3, 0.0).current_A)
+
+
+def test_current_command_respects_the_driver_range():
+    d = GimcDesign.build()
+    st = GimcStepper(d, load_threshold(), mode="k0")
+    for _ in range(20):
+        res = st.step(d.params.gap_max_m, -2e-3)  # ball far too low: controller wants a lot
+        assert d.params.current_min_A <= res.current_A <= d.params.current_max_A
+    assert st.saturated > 0
+
+
+def test_switch_rules():
+    m = Switch(1.0, "memoryless")
+    assert [m.update(r, 0.001 * i) for i, r in enumerate([0.5, 1.5, 0.5, 1.5])] == [False, True, False, True]
+    lat = Switch(1.0, "latched")
+    assert [lat.update(r, 0.001 * i) for i, r in enumerate([0.5, 1.5, 0.1, 0.1])] == [False, True, True, True]
+    h = Switch(1.0, "hysteresis", off_ratio=0.5, dwell_s=0.01)
+    seq = [h.update(r, 0.001 * i) for i, r in enumerate([1.5] + [0.8] * 5 + [0.2] * 20)]
+    assert seq[0] and all(seq[:6])  # 0.8 is above the off level: stays on
+    assert seq.index(False) == 10  # off once below 0.5 J_th *and* 10 ms after switching on
+    assert h.switches == 2
+    for bad in [0.0, -1.0, float("nan"), float("inf")]:
+        with pytest.raises(ValueError, match="threshold"):
+            Switch(bad)
+    with pytest.raises(ValueError, match="rule"):
+        Switch(1.0, "sometimes")
+
+
+def test_ramp_moves_q_gain_gradually():
+    st = GimcStepper(GimcDesign.build(), 1e-12, mode="k", ramp_s=0.01)
+    gains = []
+    for _ in range(15):
+        st.step(5.0e-3, 0.0)
+        gains.append(st.q_gain)
+    assert gains[0] == pytest.approx(0.1) and gains[9] == pytest.approx(1.0) and gains[-1] == 1.0

@@ -1,0 +1,101 @@
+"""Plant model (8)-(12) and the nonlinear simulator."""
+import math
+
+import numpy as np
+import pytest
+
+from gimc_ros.plant import G_M_S2, NOMINAL, linear_coefficients, linear_model
+from gimc_ros.simulator import H_S, SUBSTEPS, MaglevSimulator, SimConfig
+
+
+def test_equilibrium_current_balances_gravity():
+    p = NOMINAL
+    I = p.current_op_A
+    assert I == pytest.approx(0.5341, abs=1e-4)
+    assert p.magnetic_force_N(p.gap_op_m, I) == pytest.approx(p.mass_kg * G_M_S2, rel=1e-12)
+    # Table I's 0.54 A is not an equilibrium: 3.58 N against 3.50 N
+    assert p.magnetic_force_N(p.gap_op_m, p.current_table_A) == pytest.approx(3.58, abs=0.01)
+
+
+def test_linearisation_matches_finite_differences_and_sign():
+    p = NOMINAL
+    kx, ki = linear_coefficients(p)
+    I, X, e = p.current_op_A, p.gap_op_m, 1e-7
+    assert kx == pytest.approx(-(p.magnetic_force_N(X + e, I) - p.magnetic_force_N(X - e, I)) / (2 * e), rel=1e-6)
+    assert ki == pytest.approx((p.magnetic_force_N(X, I + e) - p.magnetic_force_N(X, I - e)) / (2 * e), rel=1e-6)
+    A, B, C, D = linear_model(p)
+    assert B[1, 0] < 0  # more current, smaller gap
+    assert max(np.linalg.eigvals(A).real) == pytest.approx(44.9, abs=0.1)
+
+
+def test_free_fall_is_integrated_exactly():
+    sim = MaglevSimulator(SimConfig(noise_std_m=0.0), gap_m=1e-3)
+    sim.current_A = 0.0
+    sim.advance(200)  # 20 ms with no current: constant acceleration g, RK4 is exact
+    t = 200 * H_S
+    assert sim.gap_m == pytest.approx(1e-3 + 0.5 * G_M_S2 * t**2, rel=1e-12)
+
+
+@pytest.mark.parametrize("delay_s", [0.0, 1e-3, 1.5e-3, 0.3e-3])
+def test_delay_line_is_exact_at_0p1ms(delay_s):
+    sim = MaglevSimulator(SimConfig(noise_std_m=0.0, delay_s=delay_s))
+    i0 = sim.current_A
+    sim.command(1.0, latency_s=0.2e-3)
+    expected = round((0.2e-3 + delay_s) / H_S)
+    seen = []
+    for _ in range(40):
+        sim.advance(1)
+        seen.append(sim.current_A)
+    # applied during the substep that starts at t = latency + delay, and not before
+    assert seen.index(1.0) == expected
+    assert all(c == i0 for c in seen[:expected])
+
+
+def test_shrinking_delay_lets_newer_command_supersede():
+    sim = MaglevSimulator(SimConfig(noise_std_m=0.0, delay_s=3e-3))
+    sim.command(0.7)  # due at 3 ms
+    sim.delay_s = 0.0
+    sim.command(0.6)  # due now: supersedes the older one
+    sim.advance(50)
+    assert sim.current_A == 0.6
+
+
+def test_current_is_clipped_and_counted_nan_included():
+    sim = MaglevSimulator(SimConfig(noise_std_m=0.0))
+    for cmd, applied in [(-1.0, 0.0), (5.0, NOMINAL.current_max_A), (float("nan"), 0.0)]:
+        sim.command(cmd)
+        sim.advance(1)
+        assert sim.current_A == applied
+    assert sim.saturated_commands == 3
+
+
+def test_touch_and_drop_are_events_not_nans():
+    sim = MaglevSimulator(SimConfig(noise_std_m=0.0))
+    sim.command(NOMINAL.current_max_A)
+    sim.advance(SUBSTEPS * 200)
+    assert sim.contact == "touch" and sim.gap_m == NOMINAL.gap_min_m
+    sim.command(0.0)
+    sim.advance(SUBSTEPS * 300)
+    assert sim.contact == "drop" and sim.gap_m == NOMINAL.gap_max_m
+    kinds = [e.kind for e in sim.events]
+    assert kinds == ["touch", "release", "drop"]
+    assert math.isfinite(sim.vel_m_s) and math.isfinite(sim.measure())
+
+
+def test_mass_change_mid_run_changes_dynamics():
+    a = MaglevSimulator(SimConfig(noise_std_m=0.0))
+    b = MaglevSimulator(SimConfig(noise_std_m=0.0))
+    b.mass_kg = 0.197  # same current now lifts a lighter ball
+    a.advance(200)
+    b.advance(200)
+    assert a.gap_m == pytest.approx(NOMINAL.gap_op_m, abs=1e-12)
+    assert b.gap_m < NOMINAL.gap_op_m - 1e-4
+
+
+def test_sensor_noise_model_is_seeded_gaussian():
+    s1 = MaglevSimulator(SimConfig(noise_std_m=2e-6, seed=7))
+    s2 = MaglevSimulator(SimConfig(noise_std_m=2e-6, seed=7))
+    m1 = np.array([s1.measure() for _ in range(5000)]) - NOMINAL.gap_op_m
+    m2 = np.array([s2.measure() for _ in range(5000)]) - NOMINAL.gap_op_m
+    assert np.array_equal(m1, m2)
+    assert np.std(m1) == pytest.approx(2e-6, rel=0.05)

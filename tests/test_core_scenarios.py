@@ -1,0 +1,74 @@
+"""The paper's findings (Section V), reproduced offline on the nonlinear simulator."""
+import json
+import re
+from pathlib import Path
+
+import pytest
+
+from gimc_ros.cli import main
+from gimc_ros.design import GimcDesign, load_latency_budget, load_threshold
+from gimc_ros.scenarios import SCENARIOS, metrics, simulate
+
+
+@pytest.fixture(scope="module")
+def results():
+    d = GimcDesign.build()
+    thr = load_threshold()
+    return {n: {c: metrics(simulate(d, c, s, thr), s) for c in s.controllers} for n, s in SCENARIOS.items()}
+
+
+def test_nominal_k0_best_and_detector_equals_k0(results):
+    m = results["nominal_step"]
+    assert all(x["levitated"] for x in m.values())
+    assert m["K0"]["iae"] < min(m["K"]["iae"], m["GIMC"]["iae"])
+    assert m["K0"]["settling_time_s"] < min(m["K"]["settling_time_s"], m["GIMC"]["settling_time_s"])
+    assert m["GIMC_detector"]["switch_times_s"] == []
+    assert m["GIMC_detector"]["iae"] == pytest.approx(m["K0"]["iae"], rel=1e-9)
+
+
+def test_perturbed_k0_deteriorates_and_detector_switches_and_does_better(results):
+    m, nom = results["perturbed_step"], results["nominal_step"]
+    assert m["K0"]["settling_time_s"] > 3 * nom["K0"]["settling_time_s"]
+    g = m["GIMC_detector"]
+    assert g["levitated"] and len(g["switch_times_s"]) == 1
+    assert 0.1 < g["switch_times_s"][0] < 1.0  # after the fault, before the step
+    assert g["iae"] < m["K0"]["iae"] and g["settling_time_s"] < m["K0"]["settling_time_s"]
+
+
+def test_stability_k0_oscillates_k_unaffected_gimc_switches_and_recovers(results):
+    m = results["stability"]
+    assert m["K0"]["oscillating"]
+    assert m["K"]["levitated"] and not m["K"]["oscillating"] and m["K"]["max_abs_deviation_m"] < 20e-6
+    g = m["GIMC_detector"]
+    assert g["levitated"] and not g["oscillating"]
+    assert len(g["switch_times_s"]) == 1 and 0.5 < g["switch_times_s"][0] < 1.5
+
+
+def test_hard_switch_is_dangerous_ramp_is_not():
+    """Switch-on with q applied at once throws the ball into the magnet in the perturbed run."""
+    d, thr, s = GimcDesign.build(), load_threshold(), SCENARIOS["perturbed_step"]
+    hard = metrics(simulate(d, "GIMC_detector", s, thr, ramp_s=0.0), s)
+    soft = metrics(simulate(d, "GIMC_detector", s, thr, ramp_s=0.1), s)
+    assert any(kind == "touch" for _, kind in hard["contact_events"])
+    assert soft["contact_events"] == [] and soft["current_max_A"] < hard["current_max_A"]
+
+
+def test_memoryless_rule_chatters_on_the_delay_fault():
+    d, thr, s = GimcDesign.build(), load_threshold(), SCENARIOS["stability"]
+    m = metrics(simulate(d, "GIMC_detector", s, thr, rule="memoryless"), s)
+    assert m["switches"] > 5
+
+
+def test_sim_cli_writes_metrics_and_plots(tmp_path):
+    assert main(["sim", "--scenario", "nominal_step", "--out", str(tmp_path)]) == 0
+    m = json.loads((tmp_path / "metrics.json").read_text())
+    keys = {"levitated", "overshoot_pct", "rise_time_s", "settling_time_s", "iae", "max_abs_deviation_m",
+            "peak_abs_r", "switch_times_s", "current_min_A", "current_max_A"}
+    assert set(m) == {"K0", "K", "GIMC", "GIMC_detector"} and all(keys <= set(v) for v in m.values())
+    assert (tmp_path / "nominal_step.png").stat().st_size > 10_000
+
+
+def test_readme_states_the_latency_budget():
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    found = re.search(r"latency budget[^\n]*?([0-9.]+) ms", text, re.I)
+    assert found and float(found.group(1)) == pytest.approx(load_latency_budget() * 1e3)
