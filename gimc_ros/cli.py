@@ -4,6 +4,7 @@
     gimc sim --list | --scenario NAME|all --out DIR   the paper's experiments, offline
     gimc latency [--json]                   the timing model: latency budget study
     gimc bench-step [--steps N]             p50/p99 time of one GIMC step
+    gimc study NAME|all --out DIR           switching, calibration, faults, sweep, bode
 
 The ROS 2 subcommands (demo, param, echo, monitor) come from :mod:`gimc_ros.ros_cli`.
 """
@@ -145,6 +146,23 @@ def cmd_bench_step(args) -> int:
     return 0
 
 
+def cmd_study(args) -> int:
+    from .studies import STUDIES, run
+
+    names = list(STUDIES) if args.name == "all" else [args.name]
+    if any(n not in STUDIES for n in names):
+        print(f"unknown study {args.name!r}; choose from {list(STUDIES)} or 'all'", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    run(names, out, Path(args.recording) if args.recording else None)
+    for n in names:
+        md = out / f"{n}.md"
+        if md.exists():
+            print(f"== {n}\n{md.read_text()}")
+    print(f"wrote {out}/")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="gimc", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="command", required=True)
@@ -167,6 +185,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=100_000)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench_step)
+    p = sub.add_parser("study", help="studies beyond the paper: tables and plots")
+    p.add_argument("name", help="switching | calibration | faults | sweep | bode | all")
+    p.add_argument("--out", default="out/study")
+    p.add_argument("--recording", default=None, help="CSV trace of the live service for the calibration study")
+    p.set_defaults(func=cmd_study)
     try:
         from . import ros_cli
     except ImportError:  # ROS layer not installed or broken: offline commands still work

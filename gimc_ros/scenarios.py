@@ -64,8 +64,8 @@ class Trace:
     saturated: int
 
 
-def make_controller(name: str, design: GimcDesign, threshold: float, rule: str = "latched",
-                    ramp_s: float = 0.1):
+def make_controller(name: str, design: GimcDesign, threshold: float, **switch_kw):
+    """K0, K (plain), GIMC (q always on) or GIMC_detector (switch: the stepper's defaults)."""
     if name == "K0":
         return LtiStepper(design, "k0")
     if name == "K":
@@ -73,18 +73,18 @@ def make_controller(name: str, design: GimcDesign, threshold: float, rule: str =
     if name == "GIMC":
         return GimcStepper(design, threshold, mode="k")
     if name == "GIMC_detector":
-        return GimcStepper(design, threshold, mode="auto", rule=rule, ramp_s=ramp_s)
+        return GimcStepper(design, threshold, mode="auto", **switch_kw)
     raise ValueError(f"controller {name!r} is not one of {CONTROLLERS}")
 
 
 def simulate(design: GimcDesign, controller: str, scenario: Scenario, threshold: float,
              latency_s: float = 0.0, noise_std_m: float = 2e-6, seed: int = 1,
-             rule: str = "latched", ramp_s: float = 0.1, step_m: float = STEP_M,
-             step_back_s: float | None = None) -> Trace:
+             step_m: float = STEP_M, step_back_s: float | None = None, **switch_kw) -> Trace:
     """Closed loop: sample, step the controller, queue the command ``latency_s`` later (the
-    timing model of the ROS service), integrate one sample."""
+    timing model of the ROS service), integrate one sample. ``switch_kw`` go to
+    :class:`GimcStepper` (rule, ramp_s, q_reset, ...)."""
     sim = MaglevSimulator(SimConfig(params=design.params, noise_std_m=noise_std_m, seed=seed))
-    ctl = make_controller(controller, design, threshold, rule, ramp_s)
+    ctl = make_controller(controller, design, threshold, **switch_kw)
     n = int(round(scenario.duration_s / TS_S))
     out = {k: np.zeros(n) for k in ("t", "gap", "ref", "cur", "cmd", "r", "f")}
     sw = np.zeros(n, dtype=bool)
@@ -122,14 +122,16 @@ def metrics(tr: Trace, scenario: Scenario, step_m: float = STEP_M) -> dict:
     touched = [e for e in tr.events if e.kind in ("touch", "drop")]
     tail = t >= t[-1] - 0.3
     final_rms = float(np.sqrt(np.mean(err[tail] ** 2)))
+    final_std = float(np.std(err[tail]))
     m = {
         "levitated": bool(not touched and np.max(np.abs(err[tail])) < 0.5e-3),
         "contact_events": [[e.t_s, e.kind] for e in touched],
         "iae": float(np.sum(np.abs(err)) * TS_S),
         "max_abs_deviation_m": float(np.max(np.abs(err))),
         "final_rms_error_m": final_rms,
-        # sustained oscillation: RMS error over the last 0.3 s above 10 um (noise alone gives ~2 um)
-        "oscillating": bool(final_rms > OSCILLATION_RMS_M),
+        # sustained oscillation: standard deviation of the error over the last 0.3 s above 10 um
+        # (noise alone gives ~2 um; a constant offset, e.g. from a sensor fault, does not count)
+        "oscillating": bool(final_std > OSCILLATION_RMS_M),
         "peak_abs_r": float(np.max(np.abs(tr.r))),
         "switch_times_s": [float(tr.t_s[i]) for i in np.flatnonzero(np.diff(tr.switch.astype(int)) == 1) + 1]
         + ([0.0] if tr.switch[0] else []),

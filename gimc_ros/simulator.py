@@ -14,6 +14,11 @@ Timing model (the same one the ROS ``plant_sim_node`` uses):
 * The gap is confined to [``gap_min_m``, ``gap_max_m``]: touching the magnet or dropping onto the
   support stops the ball (inelastic) and is recorded as an event, never as a NaN or exception.
 
+More faults (after the GIMC fault-tolerance papers the paper cites, [5], [6]): a sensor gain
+(``sensor_gain``, measured = gain x gap + bias) and bias (``sensor_bias_m``), a weakening coil
+(``coil_gain`` scales k of (9): 1 is healthy, 0.8 a 20 % loss of actuator gain), and a constant
+external force (``force_disturbance_N``).
+
 Sensor-noise model: white Gaussian noise of standard deviation ``noise_std_m`` (default 2 um,
 typical of an eddy-current gap sensor) added to every sample, from a seeded generator so runs are
 reproducible. Without it the linear loop on the nominal plant has nothing to excite the
@@ -50,6 +55,9 @@ class SimConfig:
     delay_s: float = 0.0
     noise_std_m: float = 2e-6
     force_disturbance_N: float = 0.0  #: constant external force, positive pushes the ball down
+    sensor_gain: float = 1.0
+    sensor_bias_m: float = 0.0
+    coil_gain: float = 1.0  #: multiplies k of (9)
     seed: int = 0
 
 
@@ -57,7 +65,8 @@ class MaglevSimulator:
     """Ball under an electromagnet, m x'' = m g - k (i/(x+x0))^2 + F_d, eq. (8)-(9).
 
     Parameters that faults change (``mass_kg``, ``delay_s``, ``noise_std_m``,
-    ``force_disturbance_N``) are plain attributes and may change between any two samples.
+    ``force_disturbance_N``, ``sensor_gain``, ``sensor_bias_m``, ``coil_gain``) are plain
+    attributes and may change between any two samples.
     """
 
     def __init__(self, config: SimConfig | None = None, gap_m: float | None = None):
@@ -67,6 +76,9 @@ class MaglevSimulator:
         self.delay_s = c.delay_s
         self.noise_std_m = c.noise_std_m
         self.force_disturbance_N = c.force_disturbance_N
+        self.sensor_gain = c.sensor_gain
+        self.sensor_bias_m = c.sensor_bias_m
+        self.coil_gain = c.coil_gain
         self._rng = np.random.default_rng(c.seed)
         self._noise = self._rng.standard_normal(4096)
         self._noise_i = 0
@@ -97,13 +109,13 @@ class MaglevSimulator:
 
     # -- sensor -----------------------------------------------------------------------------
     def measure(self) -> float:
-        """Measured gap (m) now: true gap plus white Gaussian noise."""
+        """Measured gap (m) now: sensor_gain x true gap + sensor_bias_m + white Gaussian noise."""
         if self._noise_i == len(self._noise):
             self._noise = self._rng.standard_normal(len(self._noise))
             self._noise_i = 0
         n = self._noise[self._noise_i]
         self._noise_i += 1
-        return self.gap_m + self.noise_std_m * float(n)
+        return self.sensor_gain * self.gap_m + self.sensor_bias_m + self.noise_std_m * float(n)
 
     # -- actuator ---------------------------------------------------------------------------
     def command(self, current_A: float, latency_s: float = 0.0) -> None:
@@ -140,7 +152,7 @@ class MaglevSimulator:
     def advance(self, n_substeps: int = SUBSTEPS) -> None:
         """Integrate ``n_substeps`` internal steps of 0.1 ms (default: one sample)."""
         p = self.p
-        k_m = p.k_Nm2_A2 / self.mass_kg
+        k_m = self.coil_gain * p.k_Nm2_A2 / self.mass_kg
         x0 = p.x0_m
         fd_m = self.force_disturbance_N / self.mass_kg
         h = H_S

@@ -50,6 +50,11 @@ class GimcStepper:
     ``mode``: 'auto' (switch decides), 'k0' (q never applied), 'k' (q always applied: the plain
     GIMC of Fig. 1, whose y -> u map is K).
 
+    Switching (defaults measured by ``gimc study switching``): ``rule`` of :mod:`detector`;
+    ``ramp_s``, the time over which q's gain moves between 0 and 1; ``q_reset``, zero Q's states
+    at each switch-on so that q starts from D_Q f rather than from states that ran while K0
+    had the loop.  The paper's hard switch is ``rule='memoryless', ramp_s=0, q_reset=False``.
+
     ``step(gap_m, reference_m)``: ``gap_m`` is the measured absolute gap (m); ``reference_m`` the
     set-point as an offset from the operating gap X (m, positive = lower). Returns a
     :class:`StepResult` whose ``current_A`` is the absolute coil current command (A).
@@ -61,7 +66,7 @@ class GimcStepper:
 
     def __init__(self, design: GimcDesign, threshold: float, mode: str = "auto",
                  rule: str = "latched", off_ratio: float = 0.5, dwell_s: float = 0.5,
-                 ramp_s: float = 0.0):
+                 ramp_s: float = 0.1, q_reset: bool = True):
         self.design = d = design
         if mode not in MODES:
             raise ValueError(f"mode {mode!r} is not one of {MODES}")
@@ -70,6 +75,8 @@ class GimcStepper:
         p = d.params
         self.dt = d.dt
         self.ramp_s = ramp_s
+        #: zero Q's states at each switch-on, so q starts from 0 (instead of Q always running)
+        self.q_reset = bool(q_reset)
         self.gap_op_m = p.gap_op_m
         self.current_op_A = p.current_op_A
         self.gap_lo_m, self.gap_hi_m = p.gap_min_m, p.gap_max_m
@@ -119,6 +126,8 @@ class GimcStepper:
         self._Phi = Phi
         self._v = [np.zeros(n + 4), np.zeros(n + 4)]
         self._x_next = [self._v[1][:n], self._v[0][:n]]  # views: x^+ of buffer i goes to the other
+        self._sq = sq
+        self._qd = float(Q.D[0, 0])
         self._out = np.zeros(4)
         self._cur = 0
         self.result = StepResult()
@@ -205,6 +214,9 @@ class GimcStepper:
             on = self.switch.update(abs_r, t)
         else:
             on = mode == "k"
+        if on and self.q_reset and not self.result.switch_on:
+            v[self._sq] = 0.0  # once per switch-on, not per sample
+            q = self._qd * f
         g = self.q_gain
         if on:
             g = g + self._ramp_rate if g + self._ramp_rate < 1.0 else 1.0

@@ -1,0 +1,341 @@
+"""Studies beyond the paper: switching strategies, threshold calibration, more faults, the
+delay x mass survival sweep, and the Bode plots of K0, K and Q (Fig. 5).
+
+``gimc study NAME --out DIR`` (NAME in :data:`STUDIES` or ``all``) writes ``DIR/NAME.json``,
+``DIR/NAME.md`` (the table) and PNG plots. Everything is seeded and reproducible.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .design import GimcDesign, load_threshold
+from .plant import PERTURBED_DELAY_S, PERTURBED_MASS_KG, STABILITY_DELAY_S
+from .scenarios import SCENARIOS, Scenario, metrics, simulate
+from .simulator import TS_S
+
+SETTLE_BAND_M = 20e-6  #: settling band after a fault: 2 % of the 1 mm step
+
+#: switching strategies compared by :func:`switching_study` (keyword arguments of GimcStepper)
+STRATEGIES = {
+    "paper: memoryless, hard": dict(rule="memoryless", ramp_s=0.0, q_reset=False),
+    "latched, hard": dict(rule="latched", ramp_s=0.0, q_reset=False),
+    "hysteresis+dwell, hard": dict(rule="hysteresis", ramp_s=0.0, q_reset=False),
+    "latched, Q running, ramp 0.1 s": dict(rule="latched", ramp_s=0.1, q_reset=False),
+    "latched, Q reset, ramp 0.1 s (default)": dict(rule="latched", ramp_s=0.1, q_reset=True),
+    "backoff, Q reset, ramp 0.1 s": dict(rule="backoff", ramp_s=0.1, q_reset=True),
+}
+DEFAULT_STRATEGY = "latched, Q reset, ramp 0.1 s (default)"
+HARD_STRATEGY = "paper: memoryless, hard"
+
+
+def _after_fault(tr, t_fault: float, t_end: float | None = None) -> dict:
+    w = tr.t_s >= t_fault
+    if t_end is not None:
+        w &= tr.t_s < t_end
+    err = tr.gap_m[w] - tr.ref_m[w]
+    t = tr.t_s[w]
+    out = np.flatnonzero(np.abs(err) > SETTLE_BAND_M)
+    sw = np.flatnonzero(np.diff(tr.switch.astype(int)) == 1) + 1
+    sw = sw[tr.t_s[sw] >= t_fault]
+    return {
+        "peak_abs_deviation_m": float(np.max(np.abs(err))),
+        "fault_to_switch_s": float(tr.t_s[sw[0]] - t_fault) if len(sw) else None,
+        "settling_time_s": (float(t[out[-1] + 1] - t_fault) if len(out) and out[-1] + 1 < len(t)
+                            else (0.0 if not len(out) else None)),
+    }
+
+
+def switching_study(design: GimcDesign, threshold: float, out: Path | None = None) -> dict:
+    """Peak deviation, fault-to-switch time, settling time and switch count per strategy on the
+    stability run and the perturbed plant; switch count on the noisy nominal plant."""
+    stab, pert, nom = SCENARIOS["stability"], SCENARIOS["perturbed_step"], SCENARIOS["nominal_step"]
+    res = {}
+    traces = {}
+    for name, kw in STRATEGIES.items():
+        row = {}
+        for lab, sc, t_f, t_end in (("stability", stab, 0.5, None), ("perturbed", pert, 0.1, 1.0)):
+            tr = simulate(design, "GIMC_detector", sc, threshold, **kw)
+            m = metrics(tr, sc)
+            row[lab] = {**_after_fault(tr, t_f, t_end), "switches": m["switches"],
+                        "levitated": m["levitated"], "oscillating": m["oscillating"]}
+            traces[(name, lab)] = tr
+        nominal_switches = [metrics(simulate(design, "GIMC_detector", nom, threshold, seed=s, **kw), nom)["switches"]
+                            for s in (1, 2, 3)]
+        row["nominal_switches"] = int(sum(nominal_switches))
+        res[name] = row
+    hard = res[HARD_STRATEGY]
+    for row in res.values():
+        for lab in ("stability", "perturbed"):
+            row[lab]["peak_ratio_vs_hard"] = hard[lab]["peak_abs_deviation_m"] / row[lab]["peak_abs_deviation_m"]
+    if out is not None:
+        _switching_plot(traces, out)
+        lines = ["| strategy | run | levitated | peak dev (mm) | x better than hard | fault->switch (s) | settling (s) | switches |",
+                 "|---|---|---|---|---|---|---|---|"]
+        for name, row in res.items():
+            for lab in ("stability", "perturbed"):
+                r = row[lab]
+                lines.append(f"| {name} | {lab} | {r['levitated']} | {r['peak_abs_deviation_m'] * 1e3:.3f} | "
+                             f"{r['peak_ratio_vs_hard']:.1f} | {_f(r['fault_to_switch_s'])} | {_f(r['settling_time_s'])} | "
+                             f"{r['switches']} |")
+        lines.append("")
+        lines.append("Switches on the nominal plant with sensor noise (3 seeds, 1 mm step): "
+                     + ", ".join(f"{n}: {r['nominal_switches']}" for n, r in res.items()))
+        _write(out, "switching", res, lines)
+    return res
+
+
+def _switching_plot(traces, out: Path):
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(2, 1, figsize=(10, 8))
+    for (name, lab), tr in traces.items():
+        a = ax[0] if lab == "stability" else ax[1]
+        a.plot(tr.t_s, (tr.gap_m - tr.ref_m) * 1e3, lw=1, label=name)
+    ax[0].set_title("stability run: 1.5 ms delay at 0.5 s")
+    ax[1].set_title("perturbed plant: Table II at 0.1 s, 1 mm step at 1.0 s")
+    ax[0].set_ylim(-1, 1)
+    ax[1].set_ylim(-3, 3)
+    for a in ax:
+        a.set_ylabel("gap - reference (mm)")
+        a.grid(alpha=0.3)
+        a.legend(fontsize=7)
+    ax[1].set_xlabel("time (s)")
+    fig.tight_layout()
+    fig.savefig(out / "switching.png", dpi=110)
+    plt.close(fig)
+
+
+# -- threshold calibration -----------------------------------------------------------------------
+CAL_THRESHOLDS = np.logspace(-5.3, -3.7, 33)
+DETECTION_FAULTS = {
+    "delay 1.5 ms": [(0.5, "delay_s", STABILITY_DELAY_S)],
+    "Table II": [(0.5, "mass_kg", PERTURBED_MASS_KG), (0.5, "delay_s", PERTURBED_DELAY_S)],
+    "coil gain 0.7": [(0.5, "coil_gain", 0.7)],
+    "force +1 N": [(0.5, "force_disturbance_N", 1.0)],
+}
+
+
+def calibration_study(design: GimcDesign, threshold: float, out: Path | None = None,
+                      seeds=range(1, 11), recording: Path | None = None) -> dict:
+    """False-alarm rate (nominal runs with noise and the 1 mm step, share of runs whose |r|
+    crosses the threshold) and detection delay (fault at 0.5 s, K0 in the loop) over a range of
+    thresholds; J_th by (7) from the offline runs and, if given, from a recording."""
+    nom = Scenario("nominal", "", 2.0, 0.2, [], 0.0)
+    peaks = np.array([np.max(np.abs(simulate(design, "GIMC_detector", nom, 1.0, seed=s).r)) for s in seeds])
+    far = [float(np.mean(peaks > th)) for th in CAL_THRESHOLDS]
+    delays = {}
+    for fname, faults in DETECTION_FAULTS.items():
+        sc = Scenario(fname, "", 2.5, None, faults, 0.5)
+        r = np.abs(simulate(design, "GIMC_detector", sc, 1.0, seed=1).r)
+        t = np.arange(len(r)) * TS_S
+        row = []
+        for th in CAL_THRESHOLDS:
+            hit = np.flatnonzero((r > th) & (t >= 0.5))
+            row.append(float(t[hit[0]] - 0.5) if len(hit) else None)
+        delays[fname] = row
+    res = {"thresholds": CAL_THRESHOLDS.tolist(), "false_alarm_rate": far, "detection_delay_s": delays,
+           "offline": {"nominal_max_abs_r": float(peaks.max()), "J_th": 1.5 * float(peaks.max()), "runs": len(peaks)},
+           "J_th_in_use": threshold}
+    if recording is not None:
+        res["recording"] = threshold_from_recording(recording)
+    if out is not None:
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(1, 2, figsize=(11, 4.5))
+        ax[0].semilogx(CAL_THRESHOLDS, far, "k.-")
+        ax[0].set_xlabel("threshold (m)")
+        ax[0].set_ylabel("false-alarm rate (share of nominal runs)")
+        for fname, row in delays.items():
+            ax[1].semilogx(CAL_THRESHOLDS, [np.nan if d is None else d for d in row], ".-", label=fname)
+        ax[1].set_xlabel("threshold (m)")
+        ax[1].set_ylabel("detection delay (s)")
+        for a in ax:
+            a.axvline(threshold, color="r", ls="--", label="J_th")
+            a.grid(alpha=0.3)
+        ax[1].legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / "calibration.png", dpi=110)
+        plt.close(fig)
+        i = int(np.argmin(np.abs(CAL_THRESHOLDS - threshold)))
+        lines = [f"J_th in use {threshold:.3e} m; offline estimate by (7): 1.5 x {peaks.max():.3e} = "
+                 f"{1.5 * peaks.max():.3e} m over {len(peaks)} nominal runs.", "",
+                 "| threshold (m) | false-alarm rate | " + " | ".join(f"delay: {f} (s)" for f in delays) + " |",
+                 "|---|---|" + "---|" * len(delays)]
+        for j in sorted({0, i - 4, i - 2, i, i + 2, i + 4, len(CAL_THRESHOLDS) - 1}):
+            if 0 <= j < len(CAL_THRESHOLDS):
+                lines.append(f"| {CAL_THRESHOLDS[j]:.2e} | {far[j]:.2f} | "
+                             + " | ".join(_f(delays[f][j]) for f in delays) + " |")
+        if "recording" in res:
+            rr = res["recording"]
+            lines += ["", f"From the recording {recording}: max |r| {rr['max_abs_r']:.3e} over "
+                          f"{rr['samples']} samples, J_th = {rr['J_th']:.3e} m."]
+        _write(out, "calibration", res, lines)
+    return res
+
+
+def threshold_from_recording(path: Path, margin: float = 1.5) -> dict:
+    """J_th by (7) from a recording of the live service on the nominal plant: a CSV with a
+    column ``r`` (or ``abs_r``), as written by ``gimc demo`` (``trace.csv``; only rows before
+    any fault, column ``fault`` == 0, if present)."""
+    import csv
+
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    if not rows:
+        raise ValueError(f"{path}: no samples")
+    key = "r" if "r" in rows[0] else "abs_r"
+    if key not in rows[0]:
+        raise ValueError(f"{path}: needs a column 'r' or 'abs_r', has {list(rows[0])}")
+    vals = [abs(float(x[key])) for x in rows if x.get("fault", "0") in ("0", "False", "")]
+    if not vals:
+        raise ValueError(f"{path}: no nominal (fault == 0) samples")
+    return {"samples": len(vals), "max_abs_r": max(vals), "J_th": margin * max(vals), "margin": margin}
+
+
+# -- more faults -------------------------------------------------------------------------------
+FAULTS = {
+    "delay 1.5 ms": [(0.5, "delay_s", STABILITY_DELAY_S)],
+    "delay 3 ms": [(0.5, "delay_s", 3e-3)],
+    "mass 0.197 kg": [(0.5, "mass_kg", PERTURBED_MASS_KG)],
+    "mass 0.45 kg": [(0.5, "mass_kg", 0.45)],
+    "Table II (0.197 kg + 1 ms)": [(0.5, "mass_kg", PERTURBED_MASS_KG), (0.5, "delay_s", PERTURBED_DELAY_S)],
+    "sensor gain 0.9": [(0.5, "sensor_gain", 0.9)],
+    "sensor bias +0.5 mm": [(0.5, "sensor_bias_m", 0.5e-3)],
+    "coil gain 0.7": [(0.5, "coil_gain", 0.7)],
+    "force +1 N": [(0.5, "force_disturbance_N", 1.0)],
+}
+
+
+def fault_study(design: GimcDesign, threshold: float, out: Path | None = None) -> dict:
+    """Which faults GIMC detects and survives, against K0 and K (ball at X, fault at 0.5 s)."""
+    res = {}
+    for fname, faults in FAULTS.items():
+        sc = Scenario(fname, "", 3.0, None, faults, 0.5, ("K0", "K", "GIMC_detector"))
+        row = {}
+        for c in sc.controllers:
+            m = metrics(simulate(design, c, sc, threshold), sc)
+            # sensor faults move the true gap on purpose: survival = no contact, no oscillation
+            up = not m["contact_events"]
+            row[c] = {"survives": up and not m["oscillating"], "levitated": up,
+                      "oscillating": m["oscillating"], "max_abs_deviation_m": m["max_abs_deviation_m"],
+                      "detected": bool(m["switch_times_s"]),
+                      "switch_s": m["switch_times_s"][0] if m["switch_times_s"] else None}
+        res[fname] = row
+    if out is not None:
+        lines = ["| fault (at 0.5 s) | K0 | K | GIMC detects | GIMC survives | GIMC switch (s) | peak dev K0 / K / GIMC (mm) |",
+                 "|---|---|---|---|---|---|---|"]
+        sv = lambda r: "survives" if r["survives"] else ("oscillates" if r["levitated"] else "falls/touches")
+        for fname, row in res.items():
+            g = row["GIMC_detector"]
+            lines.append(f"| {fname} | {sv(row['K0'])} | {sv(row['K'])} | {g['detected']} | {g['survives']} | "
+                         f"{_f(g['switch_s'])} | " + " / ".join(f"{row[c]['max_abs_deviation_m'] * 1e3:.2f}"
+                                                             for c in ("K0", "K", "GIMC_detector")) + " |")
+        lines.append("")
+        lines.append("Sensor gain and bias faults move the true gap by design (the loop regulates the "
+                     "*measured* gap); a bias is indistinguishable from a set-point change, so no residual "
+                     "can detect it.")
+        _write(out, "faults", res, lines)
+    return res
+
+
+# -- delay x mass sweep (issue 5) --------------------------------------------------------------
+SWEEP_DELAYS_S = tuple(round(0.25e-3 * i, 6) for i in range(13))  # 0 .. 3 ms
+SWEEP_MASSES_KG = (0.15, 0.2, 0.25, 0.3, 0.357, 0.4, 0.45)
+
+
+def sweep_study(design: GimcDesign, threshold: float, out: Path | None = None,
+                delays_s=SWEEP_DELAYS_S, masses_kg=SWEEP_MASSES_KG) -> dict:
+    """Survive (ball levitated, oscillation decayed) / fail for K0, K and GIMC with detector
+    over delay x mass, both applied at 0.5 s to a ball levitating at X, 3 s runs."""
+    ctrls = ("K0", "K", "GIMC_detector")
+    grid = {c: np.zeros((len(masses_kg), len(delays_s)), dtype=bool) for c in ctrls}
+    for i, m in enumerate(masses_kg):
+        for j, d in enumerate(delays_s):
+            sc = Scenario("sweep", "", 3.0, None, [(0.5, "mass_kg", m), (0.5, "delay_s", d)], 0.5, ctrls)
+            for c in ctrls:
+                mm = metrics(simulate(design, c, sc, threshold), sc)
+                grid[c][i, j] = mm["levitated"] and not mm["oscillating"]
+    res = {"delays_s": list(delays_s), "masses_kg": list(masses_kg),
+           "survives": {c: g.tolist() for c, g in grid.items()},
+           "gimc_survives_where_k_survives": bool(np.all(grid["GIMC_detector"] | ~grid["K"]))}
+    if out is not None:
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(1, 3, figsize=(13, 4), sharey=True)
+        for a, c in zip(ax, ctrls):
+            a.imshow(grid[c], origin="lower", cmap="RdYlGn", vmin=0, vmax=1, aspect="auto",
+                     extent=(delays_s[0] * 1e3 - 0.125, delays_s[-1] * 1e3 + 0.125, -0.5, len(masses_kg) - 0.5))
+            a.set_title(f"{c}: green = survives")
+            a.set_xlabel("delay (ms)")
+            a.set_yticks(range(len(masses_kg)), [f"{m:g}" for m in masses_kg])
+        ax[0].set_ylabel("mass (kg)")
+        fig.tight_layout()
+        fig.savefig(out / "sweep.png", dpi=110)
+        plt.close(fig)
+        lines = []
+        for c in ctrls:
+            lines += [f"**{c}** (S = survives, x = fails)", "",
+                      "| mass \\ delay (ms) | " + " | ".join(f"{d * 1e3:g}" for d in delays_s) + " |",
+                      "|---|" + "---|" * len(delays_s)]
+            for i, m in enumerate(masses_kg):
+                lines.append(f"| {m:g} | " + " | ".join("S" if v else "x" for v in grid[c][i]) + " |")
+            lines.append("")
+        lines.append(f"GIMC survives wherever K survives: {res['gimc_survives_where_k_survives']}")
+        _write(out, "sweep", res, lines)
+    return res
+
+
+# -- Bode plots (Fig. 5) -----------------------------------------------------------------------
+def bode_study(design: GimcDesign, threshold: float, out: Path | None = None) -> dict:
+    from .design import load_artefact
+
+    w = np.logspace(-1, np.log10(np.pi / design.dt * 0.999), 600)
+    arte = load_artefact()
+    curves = {"K0 (continuous)": arte["K0"][0](1j * w), "K (continuous)": arte["K"][0](1j * w),
+              "K0 (Tustin, 1 kHz)": design.k0.freqresp(w)[:, 0, 0], "K (Tustin, 1 kHz)": design.k.freqresp(w)[:, 0, 0],
+              "Q (1 kHz)": design.q.freqresp(w)[:, 0, 0]}
+    if out is not None:
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(2, 1, figsize=(9, 7), sharex=True)
+        for lab, h in curves.items():
+            ls = "--" if "continuous" in lab else "-"
+            ax[0].semilogx(w, 20 * np.log10(np.abs(h)), ls, label=lab)
+            ax[1].semilogx(w, np.degrees(np.unwrap(np.angle(h))), ls, label=lab)
+        ax[0].set_ylabel("gain (dB)")
+        ax[1].set_ylabel("phase (deg)")
+        ax[1].set_xlabel("frequency (rad/s)")
+        ax[0].set_title("Controllers (Fig. 5) and the Youla parameter Q")
+        for a in ax:
+            a.grid(alpha=0.3, which="both")
+        ax[0].legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / "bode.png", dpi=110)
+        plt.close(fig)
+    return {"omega_rad_s": [float(w[0]), float(w[-1])], "curves": list(curves)}
+
+
+STUDIES = {"switching": switching_study, "calibration": calibration_study, "faults": fault_study,
+           "sweep": sweep_study, "bode": bode_study}
+
+
+def _f(x):
+    return "-" if x is None else f"{x:.3f}"
+
+
+def _write(out: Path, name: str, res: dict, lines: list[str]) -> None:
+    (out / f"{name}.json").write_text(json.dumps(res, indent=2))
+    (out / f"{name}.md").write_text("\n".join(lines) + "\n")
+
+
+def run(names, out: Path, recording: Path | None = None) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    design, thr = GimcDesign.build(), load_threshold()
+    results = {}
+    for n in names:
+        kw = {"recording": recording} if n == "calibration" and recording else {}
+        results[n] = STUDIES[n](design, thr, out, **kw)
+    return results
