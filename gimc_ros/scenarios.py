@@ -61,7 +61,7 @@ class Trace:
     f: np.ndarray
     switch: np.ndarray
     events: list
-    saturated: int
+    saturated: int  #: commands clipped to the driver range (by the controller or the plant)
 
 
 def make_controller(name: str, design: GimcDesign, threshold: float, **switch_kw):
@@ -111,7 +111,7 @@ def simulate(design: GimcDesign, controller: str, scenario: Scenario, threshold:
         sw[k] = res.switch_on
         sim.advance()
     return Trace(out["t"], out["gap"], out["ref"], out["cur"], out["cmd"], out["r"], out["f"], sw,
-                 list(sim.events), sim.saturated_commands)
+                 list(sim.events), sim.saturated_commands + ctl.saturated)
 
 
 def metrics(tr: Trace, scenario: Scenario, step_m: float = STEP_M) -> dict:

@@ -8,10 +8,20 @@ Signals per sample k (deviations from the operating point X, I):
     q   = Q f                                    Youla output (5)
     u   = C_k x_k + D_k e + g q                  K0 block, V~ u = U~ e + q   (g = 1 if s else 0)
     u_a = clip(I + u, i_min, i_max) - I          the current the coil driver can give
-    x_k^+ = A_k x_k + B_k e - L_k g q            x_o^+ = (A + L C) x_o + B u_a - L y
+    x_k^+ = A_k x_k + B_k e - L_k g q            x_o^+ = (A + L C) x_o + B u_a - L y   (unsaturated)
     x_q^+ = A_q x_q + B_q f                      x_h^+ = A_h x_h + B_h f
-Q's states always run; only its output is gated. The observer is driven by the applied
-(clipped) current, so saturation itself produces no residual.
+Q's states always run; only its output is gated (and, by default, they are zeroed at each
+switch-on). The observer is driven by the applied (clipped) current, so saturation itself
+produces no residual.
+
+Saturation: the K0 block is realised in observer form driven by the applied current,
+x_k^+ = (A_k + L_k C_k) x_k + (B_k + L_k D_k) e - L_k u_a, which equals the block above while the
+driver is not saturated and is the observer-based anti-windup otherwise. With the default
+L_k = 0 it is plain K0: K0's integrator is so slow (pole at -0.01 rad/s) that the tens of
+milliseconds of saturation of a catch from the support wind it up by nothing measurable
+(``test_recovers_after_saturation``: back at X within 0.5 s from 15, 8 and 1 mm, coil off).
+Measured with placed L_k, anti-windup removes the overshoot of large downward steps but makes
+upward steps hit the magnet, so it is not the default.
 
 All the above is two matrix-vector products on preallocated buffers: ``out = C_out v`` gives
 (f, r, q, u0) from v = [x; y; r_ref; u_a; g q], then ``x^+ = Phi v``.  No array is allocated
@@ -109,10 +119,13 @@ class GimcStepper:
         Cout[3, ir] = K0.D[0, 0]
 
         Phi = np.zeros((n, n + 4))
-        Phi[sk, sk] = K0.A
-        Phi[sk, iy] = -K0.B[:, 0]
-        Phi[sk, ir] = K0.B[:, 0]
-        Phi[sk, igq] = -d.Lk[:, 0]
+        # K0 block in observer form, driven by the *applied* current (anti-windup, see class doc):
+        # x_k^+ = (A_k + L_k C_k) x_k + (B_k + L_k D_k) e - L_k u_a
+        Bkh = K0.B[:, 0] + d.Lk[:, 0] * K0.D[0, 0]
+        Phi[sk, sk] = K0.A + d.Lk @ K0.C
+        Phi[sk, iy] = -Bkh
+        Phi[sk, ir] = Bkh
+        Phi[sk, iu] = -d.Lk[:, 0]
         Ah = G.A + d.L @ G.C
         Phi[so, so] = Ah
         Phi[so, iu] = G.B[:, 0]

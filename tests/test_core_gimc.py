@@ -136,3 +136,26 @@ def test_ramp_moves_q_gain_gradually():
         st.step(5.0e-3, 0.0)
         gains.append(st.q_gain)
     assert gains[0] == pytest.approx(0.1) and gains[9] == pytest.approx(1.0) and gains[-1] == 1.0
+
+
+@pytest.mark.parametrize("gap0_m", [15e-3, 8e-3, 1e-3])
+@pytest.mark.parametrize("mode", ["k0", "auto"])
+def test_recovers_after_saturation(gap0_m, mode):
+    """Ball dropped on its support (15 mm), far below (8 mm) or near the magnet (1 mm), coil off:
+    the controller saturates the driver, then levitates the ball at X without windup."""
+    from gimc_ros.simulator import MaglevSimulator, SimConfig
+
+    d = GimcDesign.build()
+    sim = MaglevSimulator(SimConfig(seed=1), gap_m=gap0_m)
+    sim.current_A = 0.0
+    st = GimcStepper(d, load_threshold(), mode=mode)
+    gaps = []
+    for _ in range(1500):
+        res = st.step(sim.measure(), 0.0)
+        sim.command(res.current_A)
+        sim.advance()
+        gaps.append(sim.gap_m)
+    gaps = np.array(gaps)
+    assert st.saturated > 5  # it really saturated
+    assert np.max(np.abs(gaps[500:] - d.params.gap_op_m)) < 50e-6  # back at X within 0.5 s, and stays
+    assert sim.contact is None
