@@ -1,0 +1,197 @@
+"""Fixtures for the end-to-end tests: real node processes over real DDS.
+
+Every test gets its own ROS_DOMAIN_ID (100-230), reserved with an flock in /tmp so concurrent
+pytest runs on the same machine never share one, never reused within a session; every process
+runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, in its own process group, and is killed
+(SIGINT, then SIGKILL of the group) at teardown. Every wait has a timeout.
+"""
+from __future__ import annotations
+
+import fcntl
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+LOCK_DIR = Path("/tmp/gimc_ros_domain_locks")
+DOMAINS = range(100, 231)
+_used: set[int] = set()
+
+
+@pytest.fixture
+def ros_domain():
+    LOCK_DIR.mkdir(exist_ok=True)
+    n = len(DOMAINS)
+    start = (os.getpid() * 7) % n
+    for i in range(n):
+        d = DOMAINS[(start + i) % n]
+        if d in _used:
+            continue
+        f = open(LOCK_DIR / f"{d}.lock", "w")
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.close()
+            continue
+        _used.add(d)
+        try:
+            yield d
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+            f.close()
+        return
+    raise RuntimeError("no free ROS_DOMAIN_ID in 100-230")
+
+
+def node_env(domain: int) -> dict:
+    env = dict(os.environ)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env["ROS_DOMAIN_ID"] = str(domain)
+    env["PYTHONUNBUFFERED"] = "1"
+    env.pop("ROS_STATIC_PEERS", None)
+    env.pop("GIMC_EXECUTOR", None)
+    return env
+
+
+class NodeProcs:
+    def __init__(self, domain: int, logdir: Path):
+        self.domain = domain
+        self.logdir = logdir
+        self.procs: list[tuple[str, subprocess.Popen, Path]] = []
+
+    def start(self, which: str, *ros_args: str, executor: str = "events") -> subprocess.Popen:
+        module = {"plant": "gimc_ros.nodes.plant_sim_node",
+                  "controller": "gimc_ros.nodes.controller_node"}[which]
+        log = self.logdir / f"{which}.log"
+        cmd = [sys.executable, "-m", module, "--executor", executor]
+        if ros_args:
+            cmd += ["--ros-args", *ros_args]
+        p = subprocess.Popen(cmd, env=node_env(self.domain), cwd=ROOT, stdout=open(log, "w"),
+                             stderr=subprocess.STDOUT, start_new_session=True)
+        self.procs.append((which, p, log))
+        return p
+
+    def log(self, which: str) -> str:
+        for w, _, log in self.procs:
+            if w == which:
+                return log.read_text()
+        return ""
+
+    def alive(self) -> None:
+        for w, p, log in self.procs:
+            assert p.poll() is None, f"{w} exited with {p.returncode}:\n{log.read_text()[-3000:]}"
+
+    def stop_all(self) -> list:
+        codes = []
+        for _, p, _ in self.procs:
+            if p.poll() is None:
+                try:
+                    os.killpg(p.pid, signal.SIGINT)
+                except ProcessLookupError:
+                    pass
+        for _, p, _ in self.procs:
+            try:
+                p.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                try:
+                    os.killpg(p.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                p.wait(timeout=5)
+            codes.append(p.returncode)
+        return codes
+
+
+@pytest.fixture
+def nodes(ros_domain, tmp_path):
+    n = NodeProcs(ros_domain, tmp_path)
+    yield n
+    n.stop_all()
+
+
+class Probe:
+    """Test-side observer: true_state (t_sim from the plant's latched 'start' event), events,
+    active_controller, /diagnostics; parameter services through RosSession."""
+
+    def __init__(self, session):
+        self.s = session
+        self.lock = threading.Lock()
+        self.stamp0 = None
+        self.states = []  # (t_sim, gap, vel, current)
+        self.events = []
+        self.active = []  # (t_sim at reception, name)
+        self.diag = {}  # node -> list of (stamp_s, values)
+        session.subscribe("true_state", self._state)
+        session.subscribe("events", self._event)
+        session.subscribe("active_controller", self._active)
+        session.subscribe("/diagnostics", self._diag)
+
+    @property
+    def t_sim(self) -> float:
+        with self.lock:
+            return self.states[-1][0] if self.states else -math.inf
+
+    def _state(self, m):
+        if self.stamp0 is None:
+            return
+        st = m.header.stamp
+        t = (st.sec * 1_000_000_000 + st.nanosec - self.stamp0) * 1e-9
+        with self.lock:
+            self.states.append((t, m.position[0], m.velocity[0], m.effort[0]))
+
+    def _event(self, m):
+        e = json.loads(m.data)
+        if e.get("kind") == "start":
+            self.stamp0 = int(e["stamp0_ns"])
+        with self.lock:
+            self.events.append(e)
+
+    def _active(self, m):
+        with self.lock:
+            self.active.append((self.states[-1][0] if self.states else -1.0, m.data))
+
+    def _diag(self, m):
+        from gimc_ros.ros_cli import diag_values
+
+        for st in m.status:
+            name = st.name.split(":")[0]
+            stamp = m.header.stamp.sec + m.header.stamp.nanosec * 1e-9
+            with self.lock:
+                self.diag.setdefault(name, []).append((stamp, diag_values(st)))
+
+    def wait_sim(self, t: float, timeout: float, procs: NodeProcs | None = None) -> None:
+        end = time.monotonic() + timeout
+        while self.t_sim < t:
+            if procs is not None:
+                procs.alive()
+            assert time.monotonic() < end, f"simulation time {self.t_sim:.3f} s < {t} s after {timeout} s"
+            time.sleep(0.05)
+
+    def contacts(self) -> list:
+        with self.lock:
+            return [e for e in self.events if e.get("kind") in ("touch", "drop")]
+
+    def gaps(self, t_from: float = -math.inf, t_to: float = math.inf):
+        import numpy as np
+
+        with self.lock:
+            a = np.array([s for s in self.states if t_from <= s[0] <= t_to])
+        return a
+
+
+@pytest.fixture
+def probe(ros_domain):
+    from gimc_ros.ros_cli import RosSession
+
+    s = RosSession("pytest_probe", domain=ros_domain)
+    p = Probe(s)
+    yield p
+    s.close()

@@ -1,0 +1,310 @@
+"""End-to-end: plant_sim_node and controller_node as real processes over real DDS (Fast DDS,
+LOCALHOST discovery, one ROS_DOMAIN_ID per test). Lockstep wherever the subject is not timing,
+so the results do not depend on the machine load; one real-time run at 1 kHz."""
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from gimc_ros.design import load_threshold
+
+X = 5e-3
+ROOT = Path(__file__).resolve().parents[1]
+LOCKSTEP = ("-p", "timing:=lockstep", "-p", "true_state_every:=5")
+
+
+def start_pair(nodes, plant_args=LOCKSTEP, ctl_args=(), executor="events"):
+    nodes.start("plant", *plant_args, executor=executor)
+    nodes.start("controller", *ctl_args, executor=executor)
+
+
+def assert_levitated(probe, t_from=0.0, min_samples=100):
+    g = probe.gaps(t_from)
+    assert len(g) > min_samples, f"only {len(g)} true_state samples"
+    dev = np.max(np.abs(g[:, 1] - X))
+    assert dev < 0.5e-3, f"gap left 5 mm +- 0.5 mm: max deviation {dev * 1e3:.3f} mm"
+    assert not probe.contacts(), f"contact events: {probe.contacts()}"
+    return dev
+
+
+def last_diag(probe, node, key=None, timeout=5.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        with probe.lock:
+            lst = list(probe.diag.get(node, []))
+        if lst and (key is None or key in lst[-1][1]):
+            return lst[-1]
+        time.sleep(0.05)
+    raise AssertionError(f"no /diagnostics from {node} within {timeout} s (have {list(probe.diag)})")
+
+
+def fault_time(probe, name, timeout=20.0):
+    """Simulation time at which the plant applied the change (its 'param' event). In lockstep
+    the simulation runs faster than the wall clock, so this is later than the request by a
+    load-dependent amount: everything after it is measured from this time."""
+    end = time.monotonic() + timeout
+    while True:
+        with probe.lock:
+            ev = [e for e in probe.events if e.get("kind") == "param" and e.get("name") == name]
+        if ev:
+            return ev[-1]["t_s"]
+        assert time.monotonic() < end, f"no 'param' event for {name}: {probe.events}"
+        time.sleep(0.02)
+
+
+# ------------------------------------------------------------------------------------ (a)
+def test_nominal_lockstep_levitates_without_switching(nodes, probe):
+    start_pair(nodes)
+    probe.wait_sim(4.0, timeout=60, procs=nodes)
+    dev = assert_levitated(probe)
+    assert dev < 0.1e-3  # nominal, at rest: tens of micrometres at most
+    names = [n for _, n in probe.active]
+    assert names and set(names) == {"K0"}, f"active controller changed: {probe.active}"
+    _, c = last_diag(probe, "/controller", "switches")
+    assert c["switches"] == 0 and c["switch_on"] is False
+    _, p = last_diag(probe, "/plant_sim", "timeouts")
+    assert p["timing"] == "lockstep"
+    assert p["answered"] >= p["published"] - 2  # every sample answered (the last may be in flight)
+    assert p["timeouts"] <= 2 and p["unmatched"] == 0
+
+
+# ------------------------------------------------------------------------------------ (b)
+def test_delay_fault_switches_to_k_and_oscillation_decays(nodes, probe):
+    start_pair(nodes)
+    probe.wait_sim(1.0, timeout=60, procs=nodes)
+    ok, reason = probe.s.set_param("/plant_sim", "delay_s", 0.0015)
+    assert ok, reason
+    assert probe.s.get_params("/plant_sim", ["delay_s"])["delay_s"] == 0.0015
+    t_f = fault_time(probe, "delay_s")
+    assert t_f >= 1.0
+    probe.wait_sim(t_f + 4.0, timeout=90, procs=nodes)
+    on = [t for t, n in probe.active if n != "K0"]
+    assert on, f"the switch never turned on: {probe.active}"
+    assert probe.active[-1][1] == "K"
+    _, c = last_diag(probe, "/controller", "last_switch_stamp_ns")
+    end = time.monotonic() + 10
+    while c["switches"] < 1:  # diagnostics from before the switch
+        assert time.monotonic() < end, c
+        time.sleep(0.1)
+        _, c = last_diag(probe, "/controller", "last_switch_stamp_ns")
+    t_on = (c["last_switch_stamp_ns"] - probe.stamp0) * 1e-9  # the measurement that switched
+    assert c["switches"] == 1, c  # latched: on once, never off
+    assert t_f <= t_on < t_f + 1.5, f"fault at {t_f:.3f} s, switched at {t_on:.3f} s"
+    assert_levitated(probe)
+    g = probe.gaps()
+    early = g[(g[:, 0] >= t_f) & (g[:, 0] < t_on + 0.5)]
+    late = g[g[:, 0] >= g[-1, 0] - 1.0]
+    rms_early = np.sqrt(np.mean((early[:, 1] - X) ** 2))
+    rms_late = np.sqrt(np.mean((late[:, 1] - X) ** 2))
+    assert rms_late < 0.5 * rms_early, f"no decay: rms {rms_early:.2e} -> {rms_late:.2e} m"
+    assert rms_late < 15e-6, f"still oscillating: final rms {rms_late:.2e} m"
+    _, c = last_diag(probe, "/controller", "switch_on")
+    assert c["switch_on"] is True and c["q_gain"] == 1.0
+
+
+# ------------------------------------------------------------------------------------ (c)
+def test_mass_fault_keeps_ball_levitated(nodes, probe):
+    start_pair(nodes)
+    probe.wait_sim(0.5, timeout=60, procs=nodes)
+    ok, reason = probe.s.set_param("/plant_sim", "mass_kg", 0.197)
+    assert ok, reason
+    t_f = fault_time(probe, "mass_kg")
+    assert t_f >= 0.5
+    probe.wait_sim(t_f + 3.0, timeout=90, procs=nodes)
+    # levitated as in gimc_ros.scenarios.metrics: no contact, back within 0.5 mm at the end
+    assert not probe.contacts(), probe.contacts()
+    assert_levitated(probe, t_from=probe.t_sim - 0.3, min_samples=20)
+    g = probe.gaps(probe.t_sim - 0.5)
+    assert np.max(np.abs(g[:, 1] - X)) < 0.05e-3  # settled back at 5 mm
+    # the lighter ball jumps towards the magnet: the transient matches the offline closed loop
+    from gimc_ros.design import GimcDesign
+    from gimc_ros.scenarios import Scenario, simulate
+
+    sc = Scenario("mass", "mass fault", t_f + 3.0, None, [(t_f, "mass_kg", 0.197)], t_f)
+    tr = simulate(GimcDesign.build(), "GIMC_detector", sc, load_threshold(), latency_s=0.0002,
+                  rule="latched", ramp_s=0.1)
+    dev_offline = np.max(np.abs(tr.gap_m - X))
+    dev = np.max(np.abs(probe.gaps()[:, 1] - X))
+    assert dev == pytest.approx(dev_offline, rel=0.2), (dev, dev_offline)
+    _, p = last_diag(probe, "/plant_sim", "mass_kg")
+    assert p["mass_kg"] == 0.197
+
+
+# ------------------------------------------------------------------------------------ (d)
+PLANT_BAD = [
+    ("mass_kg", -0.3, ["-0.3", "[0.05, 2]"]),
+    ("mass_kg", float("nan"), ["nan", "[0.05, 2]"]),
+    ("mass_kg", float("inf"), ["inf", "[0.05, 2]"]),
+    ("mass_kg", 5.0, ["5.0", "[0.05, 2]"]),
+    ("mass_kg", "heavy", ["'heavy'", "[0.05, 2]", "str"]),
+    ("mass_kg", 1, ["1", "[0.05, 2]", "int"]),
+    ("delay_s", 0.02, ["0.02", "[0, 0.01]"]),
+    ("delay_s", -1e-3, ["-0.001", "[0, 0.01]"]),
+    ("noise_std_m", 1.0, ["1.0", "[0, 0.0001]"]),
+    ("force_disturbance_N", float("-inf"), ["-inf", "[-5, 5]"]),
+    ("timing", "realtime", ["read-only"]),
+]
+CTL_BAD = [
+    ("mode", "turbo", ["'turbo'", "'auto', 'k0', 'k'"]),
+    ("mode", 3, ["3", "'auto', 'k0', 'k'"]),
+    ("threshold", 0.0, ["0.0", "(0, 0.01]"]),
+    ("threshold", -1e-5, ["-1e-05", "(0, 0.01]"]),
+    ("threshold", float("nan"), ["nan", "(0, 0.01]"]),
+    ("reference_m", 0.01, ["0.01", "[-0.002, 0.003]"]),
+    ("rule", "sometimes", ["'sometimes'", "'memoryless', 'latched', 'hysteresis'"]),
+    ("ramp_s", float("inf"), ["inf", "[0, 10]"]),
+    ("ramp_s", True, ["True", "[0, 10]"]),
+]
+
+
+def test_invalid_parameters_refused_with_reason_and_old_value_kept(nodes, probe):
+    start_pair(nodes)
+    probe.wait_sim(0.2, timeout=60, procs=nodes)
+    for node, cases in (("/plant_sim", PLANT_BAD), ("/controller", CTL_BAD)):
+        names = sorted({c[0] for c in cases})
+        before = probe.s.get_params(node, names)
+        for name, value, must in cases:
+            ok, reason = probe.s.set_param(node, name, value)
+            assert not ok, f"{node} {name} = {value!r} was accepted"
+            assert name in reason, reason
+            for m in must:
+                assert m in reason, f"{node} {name}={value!r}: {m!r} not in reason {reason!r}"
+        after = probe.s.get_params(node, names)
+        assert after == before, f"{node}: refused values changed parameters: {before} -> {after}"
+    # the same path accepts a valid value, and the nodes are still running
+    ok, reason = probe.s.set_param("/controller", "mode", "k0")
+    assert ok, reason
+    assert probe.s.get_params("/controller", ["mode"])["mode"] == "k0"
+    ok, reason = probe.s.set_param("/plant_sim", "noise_std_m", 1e-6)
+    assert ok, reason
+    nodes.alive()
+
+
+def test_params_files_load_through_the_real_nodes(nodes, probe, tmp_path):
+    plant_yaml = yaml.safe_load((ROOT / "params/plant_sim.yaml").read_text())["plant_sim"]["ros__parameters"]
+    ctl_yaml = yaml.safe_load((ROOT / "params/controller.yaml").read_text())["controller"]["ros__parameters"]
+    # a modified copy too, so that the values provably come from the file
+    mod = dict(plant_yaml, timing="lockstep", seed=7, noise_std_m=3e-6, lockstep_latency_s=0.0003,
+               true_state_every=5)
+    f = tmp_path / "plant.yaml"
+    f.write_text(yaml.safe_dump({"plant_sim": {"ros__parameters": mod}}))
+    nodes.start("plant", "--params-file", str(f))
+    nodes.start("controller", "--params-file", str(ROOT / "params/controller.yaml"))
+    got = probe.s.get_params("/plant_sim", sorted(mod), timeout=20)
+    assert got == mod
+    got = probe.s.get_params("/controller", sorted(ctl_yaml) + ["threshold"], timeout=20)
+    assert {k: got[k] for k in ctl_yaml} == ctl_yaml
+    assert got["threshold"] == pytest.approx(load_threshold())
+    probe.wait_sim(1.0, timeout=60, procs=nodes)
+    assert_levitated(probe)
+
+
+# ------------------------------------------------------------------------------------ (e)
+def test_realtime_1khz_every_sample_published_and_answered(nodes, probe, tmp_path):
+    rt = ("-p", "rt_priority:=20")
+    start_pair(nodes, plant_args=("-p", "timing:=realtime", "-p", "true_state_every:=20", *rt),
+               ctl_args=rt)
+    probe.wait_sim(1.0, timeout=60, procs=nodes)
+    s0, a = last_diag(probe, "/plant_sim", "published")
+    n0 = len(probe.diag["/plant_sim"])
+    end = time.monotonic() + 12
+    while len(probe.diag["/plant_sim"]) < n0 + 5:  # 5 diagnostics periods, ~5 s
+        assert time.monotonic() < end
+        time.sleep(0.05)
+    s1, b = probe.diag["/plant_sim"][n0 + 4]
+    _, c = last_diag(probe, "/controller", "missed_samples")
+    wall = s1 - s0
+    expected = wall / 1e-3
+    published = b["published"] - a["published"]
+    answered = b["answered"] - a["answered"]
+    figures = {"wall_s": wall, "expected": expected, "published": published, "answered": answered,
+               "unmatched": b["unmatched"], "late_ticks": b["late_ticks"] - a["late_ticks"],
+               "controller_missed_total": c["missed_samples"],
+               "controller_received_total": c["received"],
+               "plant_latency_p50_us": b["latency_p50_us"], "plant_latency_p99_us": b["latency_p99_us"],
+               "plant_latency_max_us": b["latency_max_us"],
+               "controller_latency_p50_us": c["latency_p50_us"], "controller_latency_p99_us": c["latency_p99_us"],
+               "step_p50_us": c["step_p50_us"], "step_p99_us": c["step_p99_us"],
+               "tick_lateness_p50_us": b["tick_lateness_p50_us"], "tick_lateness_p99_us": b["tick_lateness_p99_us"]}
+    print("\nrealtime figures:", json.dumps(figures, indent=1))
+    (ROOT / "out").mkdir(exist_ok=True)
+    (ROOT / "out" / "realtime_e2e.json").write_text(json.dumps(figures, indent=1))
+    assert wall > 4.0
+    assert published >= 0.999 * expected, figures
+    assert answered >= 0.999 * published, figures
+    assert b["unmatched"] == 0, figures
+    assert not probe.contacts(), probe.contacts()
+
+
+# ------------------------------------------------------------------------------------ (f)
+@pytest.mark.parametrize("executor", ["events", "single"])
+def test_diagnostics_timers_and_parameter_services_under_executor(nodes, probe, executor):
+    start_pair(nodes, plant_args=("-p", "timing:=realtime", "-p", "true_state_every:=20"),
+               executor=executor)
+    probe.wait_sim(0.5, timeout=60, procs=nodes)
+    ok, reason = probe.s.set_param("/controller", "reference_m", 0.0005)
+    assert ok, reason
+    assert probe.s.get_params("/controller", ["reference_m"])["reference_m"] == 0.0005
+    end = time.monotonic() + 15
+    while min(len(probe.diag.get(n, [])) for n in ("/plant_sim", "/controller")) < 3:
+        assert time.monotonic() < end, f"diagnostics: { {k: len(v) for k, v in probe.diag.items()} }"
+        time.sleep(0.05)
+    _, c = probe.diag["/controller"][-1]
+    for k in ("rate_hz", "latency_p50_us", "latency_p99_us", "missed_samples", "bad_measurements",
+              "step_p50_us", "step_p99_us", "received"):
+        assert k in c, k
+    assert 800 < c["rate_hz"] < 1100, c
+    assert c["reference_m"] == 0.0005
+    assert 0 < c["step_p50_us"] < 1000 and math.isfinite(c["latency_p50_us"])
+    assert c["bad_measurements"] == 0
+    _, p = probe.diag["/plant_sim"][-1]
+    assert 950 < p["rate_hz"] < 1050, p
+    assert executor in nodes.log("controller") and executor in nodes.log("plant")
+    # the set-point change reached the loop: the ball moved to about 5.5 mm
+    probe.wait_sim(probe.t_sim + 0.5, timeout=20, procs=nodes)
+    g = probe.gaps(probe.t_sim - 0.2)
+    assert abs(np.mean(g[:, 1]) - 5.5e-3) < 0.1e-3
+
+
+# ------------------------------------------------------------------------------- gimc CLI
+def _cli(args, domain, timeout):
+    import subprocess
+    import sys
+
+    from conftest import node_env
+
+    return subprocess.run([sys.executable, "-m", "gimc_ros.ros_cli", *args], env=node_env(domain),
+                          capture_output=True, text=True, timeout=timeout, start_new_session=True)
+
+
+def test_cli_param_get_set_and_refusal_exit_codes(nodes, ros_domain):
+    start_pair(nodes)
+    r = _cli(["param", "set", "/plant_sim", "delay_s", "0.001", "--timeout", "20"], ros_domain, 60)
+    assert r.returncode == 0, r.stdout + r.stderr
+    r = _cli(["param", "get", "/plant_sim", "delay_s"], ros_domain, 60)
+    assert r.returncode == 0 and "0.001" in r.stdout, r.stdout + r.stderr
+    r = _cli(["param", "set", "/plant_sim", "mass_kg", "nan"], ros_domain, 60)
+    assert r.returncode == 1 and "nan" in r.stderr and "[0.05, 2]" in r.stderr, r.stdout + r.stderr
+    r = _cli(["param", "set", "/controller", "mode", "turbo"], ros_domain, 60)
+    assert r.returncode == 1 and "'turbo'" in r.stderr, r.stdout + r.stderr
+    r = _cli(["echo", "gap", "--count", "3", "--timeout", "20"], ros_domain, 60)
+    assert r.returncode == 0 and r.stdout.count("range=") == 3, r.stdout + r.stderr
+
+
+def test_cli_demo_lockstep_switches_and_writes_outputs(ros_domain, tmp_path):
+    out = tmp_path / "demo"
+    r = _cli(["demo", "--domain", str(ros_domain), "--out", str(out), "--duration", "2.0",
+              "--timing", "lockstep", "--rt-priority", "0"], ros_domain, 150)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    assert "SWITCH -> active controller K" in r.stdout
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["levitated"] is True
+    assert m["switch_times_s"] and m["switch_times_s"][0] >= m["fault_time_s"]
+    assert (out / "demo.png").stat().st_size > 10_000
+    assert m["node_exit_codes"] == [0, 0]
