@@ -182,6 +182,11 @@ class GimcStepper:
             raise ValueError(f"threshold {value!r} must be finite and > 0")
         self.switch.threshold = float(value)
 
+    def set_rule(self, rule: str) -> None:
+        """Change the switch rule (re-arms the switch: it starts off)."""
+        sw = self.switch
+        self.switch = Switch(sw.threshold, rule, sw.off_ratio, sw.dwell_s, sw.probe_s, sw.max_dwell_s)
+
     def set_mode(self, mode: str) -> None:
         if mode not in MODES:
             raise ValueError(f"mode {mode!r} is not one of {MODES}")

@@ -9,7 +9,7 @@ controller:
     # threshold: 4.8e-5
     mode: auto            # 'auto' (the detector switch decides), 'k0' (K0 only), 'k' (q always on: K)
     reference_m: 0.0      # [-2e-3, 3e-3] m  set-point as an offset from X = 5 mm, positive = bigger gap
-    rule: latched         # switch rule: memoryless (the paper's), latched, hysteresis
+    rule: latched         # switch rule: memoryless (the paper's), latched, hysteresis, backoff
     ramp_s: 0.1           # [0, 10] s  time for q's gain to move between 0 and 1 on a switch
     # --- read-only ---------------------------------------------------------------------------
     diagnostics_period_s: 1.0   # [0.1, 60] s  period of /diagnostics

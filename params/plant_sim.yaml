@@ -20,3 +20,7 @@ plant_sim:
                                 #   the stability experiment, beyond K0's 1.377 ms delay margin)
     noise_std_m: 2.0e-6         # [0, 1e-4] m  gap-sensor white noise (standard deviation)
     force_disturbance_N: 0.0    # [-5, 5] N  constant external force, positive pushes the ball down
+    sensor_gain: 1.0            # [0.5, 1.5]  sensor gain fault: measured = gain x gap + bias + noise
+    sensor_bias_m: 0.0          # [-2e-3, 2e-3] m  sensor bias fault
+    coil_gain: 1.0              # [0.3, 1.5]  actuator gain: scales k of (9) (0.7 = coil 30 % weaker)
+    rate_hz: 1000.0             # read-only [100, 20000] Hz; not 1000 only for timing benchmarks

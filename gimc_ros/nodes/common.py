@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import gc
 import ctypes.util
 import math
 import os
@@ -264,8 +265,41 @@ def parse_node_args(argv, prog: str, description: str):
                     help="rclpy executor: 'events' (rclpy.experimental.EventsExecutor, driven by "
                          "spin_once: lowest latency) or 'single' (SingleThreadedExecutor). "
                          "Default: $GIMC_EXECUTOR or events")
+    ap.add_argument("--stats-out", default=None, metavar="PATH",
+                    help="write the probes of the whole run (every tick / step, for gimc bench) "
+                         "as JSON to PATH at exit")
+    if prog == "plant_sim_node":
+        ap.add_argument("--duration", type=float, default=None, metavar="S",
+                        help="stop after S seconds of samples (default: run until interrupted)")
     ours = ap.parse_args(remove_ros_args(argv)[1:])
     return argv, ours
+
+
+class RunProbe:
+    """Preallocated per-sample records for ``--stats-out`` (NaN = no record); ``put`` is a
+    bounds-checked scalar store, so probing allocates nothing on the hot path."""
+
+    def __init__(self, capacity: int):
+        import numpy as np
+
+        self.a = np.full(int(capacity), np.nan)
+        self.n = 0
+
+    def put(self, i: int, value: float) -> None:
+        if 0 <= i < len(self.a):
+            self.a[i] = value
+            if i >= self.n:
+                self.n = i + 1
+
+    def tolist(self) -> list:
+        return self.a[: self.n].tolist()
+
+
+def write_stats(path: str, data: dict) -> None:
+    import json
+
+    with open(path, "w") as fh:
+        json.dump(data, fh)
 
 
 def make_executor(kind: str):
@@ -325,6 +359,13 @@ def spin_until_shutdown(node: Node, executor, stop: threading.Event, on_stop=Non
     from rclpy.executors import ExternalShutdownException
 
     executor.add_node(node)
+    # Start-up garbage goes to the permanent generation and the cyclic collector is off while the
+    # loop runs: a collection would stall the 1 kHz path for milliseconds. The hot paths create
+    # no reference cycles (rclpy's messages are freed by reference counting), so memory stays
+    # flat: peak RSS is reported by gimc bench.
+    gc.collect()
+    gc.freeze()
+    gc.disable()
     try:
         while not stop.is_set() and rclpy.ok():
             executor.spin_once(timeout_sec=0.05)

@@ -41,12 +41,12 @@ from std_msgs.msg import Bool, Float64, String
 from std_srvs.srv import Trigger
 
 from gimc_ros.design import GimcDesign, load_threshold
-from gimc_ros.detector import SWITCH_RULES, Switch
+from gimc_ros.detector import SWITCH_RULES
 from gimc_ros.stepper import MODES, GimcStepper
 
 from .common import (DIAG_QOS, LATCHED_QOS, LOOP_READER_QOS, SENSOR_QOS, TS_NS, ParamSpec,
-                     ValidatedNode, init_rclpy, make_executor, parse_node_args, percentiles_us,
-                     spin_until_shutdown, tune_thread_for_latency)
+                     RunProbe, ValidatedNode, init_rclpy, make_executor, parse_node_args,
+                     percentiles_us, spin_until_shutdown, tune_thread_for_latency, write_stats)
 
 RING = 4096
 MISSED_GAP_NS = TS_NS * 3 // 2
@@ -60,7 +60,7 @@ def controller_specs(threshold: float) -> list[ParamSpec]:
                   "'k': q always applied (plain GIMC, y -> u map K)", "str", choices=MODES),
         ParamSpec("reference_m", 0.0, "gap set-point as an offset from X = 5 mm (positive = bigger "
                   "gap): 0.001 commands the 1 mm step", lo=-2e-3, hi=3e-3, unit="m"),
-        ParamSpec("rule", "latched", "switch rule: memoryless (paper), latched, hysteresis; changing "
+        ParamSpec("rule", "latched", "switch rule: memoryless (paper), latched, hysteresis, backoff; changing "
                   "it re-arms the switch", "str", choices=SWITCH_RULES),
         ParamSpec("ramp_s", 0.1, "time over which q's gain moves between 0 and 1 on a switch",
                   lo=0.0, hi=10.0, unit="s"),
@@ -72,8 +72,11 @@ def controller_specs(threshold: float) -> list[ParamSpec]:
 
 
 class ControllerNode(ValidatedNode):
-    def __init__(self, design: GimcDesign | None = None, **kw):
+    def __init__(self, design: GimcDesign | None = None, probe: bool = False, **kw):
         super().__init__("controller", **kw)
+        #: --stats-out: compute time of every step, ns (10 min at 1 kHz preallocated)
+        self.probe_step = RunProbe(600_000) if probe else None
+        self.probe_rx = RunProbe(600_000) if probe else None  # measurement stamp -> receive, ns
         self._declare_specs(controller_specs(load_threshold()))
         gp = self.get_parameter
         self.design = design or GimcDesign.build()
@@ -129,8 +132,7 @@ class ControllerNode(ValidatedNode):
             elif n == "reference_m":
                 self.reference_m = v
             elif n == "rule":
-                old = st.switch
-                st.switch = Switch(old.threshold, v, old.off_ratio, old.dwell_s)
+                st.set_rule(v)
             elif n == "ramp_s":
                 st.ramp_s = v
             else:
@@ -198,6 +200,9 @@ class ControllerNode(ValidatedNode):
         self._lat[i] = t_rx - sns
         self._step[i] = p1 - p0
         self._cb[i] = p2 - p0
+        if self.probe_step is not None:
+            self.probe_step.put(self.received, p1 - p0)
+            self.probe_rx.put(self.received, t_rx - sns)
         self.received += 1
 
     # ---------------------------------------------------------------- diagnostics
@@ -252,7 +257,7 @@ def main(argv=None) -> int:
     argv, ours = parse_node_args(argv, "controller_node", "GIMC controller node (one step per sample)")
     stop = init_rclpy(argv)
     try:
-        node = ControllerNode()
+        node = ControllerNode(probe=ours.stats_out is not None)
     except Exception as e:  # noqa: BLE001 - bad parameter file etc.
         print(f"controller_node: {e}", flush=True)
         rclpy.shutdown()
@@ -260,7 +265,17 @@ def main(argv=None) -> int:
     tune_thread_for_latency(node.get_parameter("rt_priority").value, node.get_logger())
     ex = make_executor(ours.executor)
     node.get_logger().info(f"executor: {ours.executor}")
-    spin_until_shutdown(node, ex, stop)
+    probes = {}
+
+    def on_stop():
+        if ours.stats_out:
+            probes.update(step_ns=node.probe_step.tolist(), rx_latency_ns=node.probe_rx.tolist(),
+                          answered=node.received,
+                          missed_samples=node.missed, bad_measurements=node.stepper.bad_measurements)
+
+    spin_until_shutdown(node, ex, stop, on_stop=on_stop)
+    if ours.stats_out:
+        write_stats(ours.stats_out, probes)
     return 0
 
 

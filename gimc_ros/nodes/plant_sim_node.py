@@ -47,7 +47,8 @@ Both modes wait, before sample 0, until a subscriber of ``gap`` and a publisher 
 
 Parameters (runtime unless marked read-only; every change is validated and refused with a reason
 naming the value and the allowed range): ``mass_kg`` [0.05, 2], ``delay_s`` [0, 0.01],
-``noise_std_m`` [0, 1e-4], ``force_disturbance_N`` [-5, 5], ``lockstep_latency_s`` [0, 0.01];
+``noise_std_m`` [0, 1e-4], ``force_disturbance_N`` [-5, 5], ``sensor_gain`` [0.5, 1.5],
+``sensor_bias_m`` [-2e-3, 2e-3], ``coil_gain`` [0.3, 1.5], ``lockstep_latency_s`` [0, 0.01];
 read-only: ``timing``, ``lockstep_timeout_s``, ``seed``, ``true_state_every``,
 ``wait_for_controller``. Service ``~/reset`` (std_srvs/Trigger): ball back at X, at rest.
 """
@@ -67,12 +68,19 @@ from std_srvs.srv import Trigger
 from gimc_ros.plant import NOMINAL
 from gimc_ros.simulator import MaglevSimulator, SimConfig
 
-from .common import (DIAG_QOS, LATCHED_QOS, LOOP_READER_QOS, SENSOR_QOS, TS_NS, ParamSpec,
+from .common import (DIAG_QOS, LATCHED_QOS, LOOP_READER_QOS, SENSOR_QOS, TS_NS, ParamSpec, RunProbe,
+                     write_stats,
                      ValidatedNode, init_rclpy, make_executor, parse_node_args, percentiles_us,
                      sleep_until_ns, spin_until_shutdown, stamp_ns, tune_thread_for_latency)
 
-RING = 4096  # samples of history kept for answered-flags and latency statistics
-RUNTIME = ("mass_kg", "delay_s", "noise_std_m", "force_disturbance_N")
+RING = 4096
+#: the loop sleeps (clock_nanosleep, absolute) until this long before a deadline, spins to
+#: ADVANCE_LEAD_NS before it, integrates the sample, and spins to the deadline to publish: the
+#: kernel's wake-up latency (~40 us here) and the integration (~20 us) leave the latency path
+SLEEP_LEAD_NS = 150_000
+ADVANCE_LEAD_NS = 50_000  #: half the simulator's 0.1 ms step: see _run  # samples of history kept for answered-flags and latency statistics
+RUNTIME = ("mass_kg", "delay_s", "noise_std_m", "force_disturbance_N", "sensor_gain", "sensor_bias_m",
+           "coil_gain")
 
 
 def plant_specs() -> list[ParamSpec]:
@@ -81,6 +89,9 @@ def plant_specs() -> list[ParamSpec]:
         ParamSpec("timing", "realtime", "'realtime': 1 kHz on the wall clock; 'lockstep': sample k+1 "
                   "only once the command for sample k arrived (or lockstep_timeout_s)", "str",
                   choices=("realtime", "lockstep"), read_only=True),
+        ParamSpec("rate_hz", 1000.0, "sample rate of the loop; the simulator still advances one 1 ms "
+                  "sample per tick, so other rates are for timing benchmarks only (gimc bench --sweep)",
+                  lo=100.0, hi=20000.0, unit="Hz", read_only=True),
         ParamSpec("lockstep_timeout_s", 0.1, "lockstep: how long to wait for the command of a sample "
                   "before advancing anyway (counted)", lo=0.001, hi=10.0, unit="s", read_only=True),
         ParamSpec("lockstep_latency_s", 0.0002, "lockstep: the simulated controller+transport latency "
@@ -100,14 +111,25 @@ def plant_specs() -> list[ParamSpec]:
                   unit="m"),
         ParamSpec("force_disturbance_N", 0.0, "constant external force on the ball, positive pushes "
                   "it down (away from the magnet)", lo=-5.0, hi=5.0, unit="N"),
+        ParamSpec("sensor_gain", 1.0, "gap sensor gain fault: measured = gain x gap + bias + noise",
+                  lo=0.5, hi=1.5),
+        ParamSpec("sensor_bias_m", 0.0, "gap sensor bias fault", lo=-2e-3, hi=2e-3, unit="m"),
+        ParamSpec("coil_gain", 1.0, "actuator gain: scales k of (9); 0.7 = a coil 30 % weaker",
+                  lo=0.3, hi=1.5),
     ]
 
 
 class PlantSimNode(ValidatedNode):
-    def __init__(self, **kw):
+    def __init__(self, duration_s: float | None = None, probe: bool = False, **kw):
         super().__init__("plant_sim", **kw)
         self._declare_specs(plant_specs())
         gp = self.get_parameter
+        self.period_ns = int(round(1e9 / gp("rate_hz").value))
+        self._sim_per_wall = TS_NS / self.period_ns  # simulated time per wall-clock time
+        self.n_samples = None if duration_s is None else int(round(duration_s * 1e9 / self.period_ns))
+        cap = self.n_samples if self.n_samples is not None else 600 * 1_000_000_000 // self.period_ns
+        self.probe_late = RunProbe(cap) if probe else None  # tick lateness, ns
+        self.probe_lat = RunProbe(cap) if probe else None  # sample instant -> first command, ns
         self.timing = gp("timing").value
         self.lockstep = self.timing == "lockstep"
         self.lockstep_timeout_s = gp("lockstep_timeout_s").value
@@ -116,7 +138,9 @@ class PlantSimNode(ValidatedNode):
         self.wait_for_controller = gp("wait_for_controller").value
         self.rt_priority = gp("rt_priority").value
         cfg = SimConfig(params=NOMINAL, delay_s=gp("delay_s").value, noise_std_m=gp("noise_std_m").value,
-                        force_disturbance_N=gp("force_disturbance_N").value, seed=gp("seed").value)
+                        force_disturbance_N=gp("force_disturbance_N").value, sensor_gain=gp("sensor_gain").value,
+                        sensor_bias_m=gp("sensor_bias_m").value, coil_gain=gp("coil_gain").value,
+                        seed=gp("seed").value)
         self.sim = MaglevSimulator(cfg)
         self.sim.mass_kg = gp("mass_kg").value
         self.p = NOMINAL
@@ -216,7 +240,8 @@ class PlantSimNode(ValidatedNode):
             if not self._started:
                 return
             self.commands += 1
-            j = (stamp_ns(msg.header.stamp) - self._t0_wall + TS_NS // 2) // TS_NS
+            P = self.period_ns
+            j = (stamp_ns(msg.header.stamp) - self._t0_wall + P // 2) // P
             k = self._k
             if not (0 <= k - j < RING):
                 self.unmatched += 1
@@ -229,10 +254,12 @@ class PlantSimNode(ValidatedNode):
                 self.sim.command(current, self.lockstep_latency_s)
             else:
                 # offset of the arrival within the simulator's current sample, on our clock
-                lat = (now - (self._t0_mono + self.sim.sample * TS_NS)) * 1e-9
+                lat = (now - (self._t0_mono + self.sim.sample * P)) * 1e-9 * self._sim_per_wall
                 self.sim.command(current, lat if lat > 0.0 else 0.0)
-                self._lat[self._lat_n % RING] = now - (self._t0_mono + j * TS_NS)
+                self._lat[self._lat_n % RING] = now - (self._t0_mono + j * P)
                 self._lat_n += 1
+                if first and self.probe_lat is not None:
+                    self.probe_lat.put(j, now - (self._t0_mono + j * P))
             if first:
                 self._flags[j % RING] = 1
                 self.answered += 1
@@ -269,9 +296,12 @@ class PlantSimNode(ValidatedNode):
         every = self.true_state_every
         lockstep = self.lockstep
         timeout = self.lockstep_timeout_s
-        half = TS_NS // 2
+        P = self.period_ns
+        half = P // 2
+        probe_late = self.probe_late
+        n_samples = self.n_samples
         with self._lock:
-            t0_mono = time.monotonic_ns() + 5 * TS_NS
+            t0_mono = time.monotonic_ns() + 5 * P
             self._t0_mono = t0_mono
             self._wall_minus_mono = time.time_ns() - time.monotonic_ns()
             self._t0_wall = t0_mono + self._wall_minus_mono
@@ -280,17 +310,16 @@ class PlantSimNode(ValidatedNode):
         self.get_logger().info("plant_sim: sample 0, simulation running")
         self._event({"kind": "start", "t_s": 0.0, "stamp0_ns": t0_wall, "timing": self.timing})
         k = 0
+        mono = time.monotonic_ns
         while not self._stop.is_set():
             if not lockstep:
-                deadline = t0_mono + k * TS_NS
-                sleep_until_ns(deadline)
-                late = time.monotonic_ns() - deadline
-                self._late[k % RING] = late
-                if late > half:
-                    self.late_ticks += 1
-                if late > self.max_lateness_ns:
-                    self.max_lateness_ns = late
-                    self.max_lateness_k = k
+                # Integrate [t_{k-1}, t_k] ADVANCE_LEAD_NS before t_k, then publish at t_k sharp.
+                # Exact: a command arriving in the last half substep (50 us) would round to t_k
+                # in the timing model, and after the advance it is applied at t_k.
+                deadline = t0_mono + k * P
+                sleep_until_ns(deadline - SLEEP_LEAD_NS)
+                while mono() < deadline - ADVANCE_LEAD_NS:
+                    pass
             with self._lock:
                 if k > 0:
                     sim.advance()
@@ -310,7 +339,19 @@ class PlantSimNode(ValidatedNode):
                         self._event({"kind": e.kind, "t_s": e.t_s, "gap_m": e.gap_m})
                     self._ev_i = len(sim.events)
                 true_gap, vel, cur = sim.gap_m, sim.vel_m_s, sim.current_A
-            s, ns = divmod(t0_wall + k * TS_NS, 1_000_000_000)
+            if not lockstep:
+                while mono() < deadline:
+                    pass
+                late = mono() - deadline
+                self._late[k % RING] = late
+                if probe_late is not None:
+                    probe_late.put(k, late)
+                if late > half:
+                    self.late_ticks += 1
+                if late > self.max_lateness_ns:
+                    self.max_lateness_ns = late
+                    self.max_lateness_k = k
+            s, ns = divmod(t0_wall + k * P, 1_000_000_000)
             st = gap_msg.header.stamp
             st.sec, st.nanosec = s, ns
             gap_msg.range = gap
@@ -331,6 +372,22 @@ class PlantSimNode(ValidatedNode):
                         if not self._flags[k % RING] and not self._stop.is_set():
                             self.timeouts += 1
             k += 1
+            if n_samples is not None and k >= n_samples:
+                self.get_logger().info(f"{k} samples done (--duration): stopping")
+                self._stop.set()
+                self.request_exit()
+
+    def request_exit(self) -> None:
+        """Ask the process to shut down (set by main to its stop event)."""
+
+    def probes(self) -> dict:
+        """The whole run's probes, for ``--stats-out`` (gimc bench)."""
+        with self._lock:
+            return {"published": self.published, "expected": self._k + 1,
+                    "tick_lateness_ns": self.probe_late.tolist() if self.probe_late else [],
+                    "latency_ns": self.probe_lat.a[: self._k + 1].tolist() if self.probe_lat else [],
+                    "gap_m": self.sim.gap_m, "contact": self.sim.contact,
+                    "period_ns": self.period_ns, "timing": self.timing}
 
     def stop(self) -> None:
         self._stop.set()
@@ -391,16 +448,26 @@ def main(argv=None) -> int:
     argv, ours = parse_node_args(argv, "plant_sim_node", "maglev simulator node (1 kHz)")
     stop = init_rclpy(argv)
     try:
-        node = PlantSimNode()
+        node = PlantSimNode(duration_s=ours.duration, probe=ours.stats_out is not None)
     except Exception as e:  # noqa: BLE001 - bad parameter file etc.
         print(f"plant_sim_node: {e}", flush=True)
         rclpy.shutdown()
         return 2
+    node.request_exit = stop.set
     # the executor thread (commands in) gets the same treatment as the loop thread
     tune_thread_for_latency(node.rt_priority, node.get_logger())
     ex = make_executor(ours.executor)
     node.get_logger().info(f"executor: {ours.executor}")
-    spin_until_shutdown(node, ex, stop, on_stop=node.stop)
+    probes = {}
+
+    def on_stop():
+        node.stop()
+        if ours.stats_out:
+            probes.update(node.probes())
+
+    spin_until_shutdown(node, ex, stop, on_stop=on_stop)
+    if ours.stats_out:
+        write_stats(ours.stats_out, probes)
     return 0
 
 
