@@ -66,6 +66,9 @@ def controller_specs(threshold: float) -> list[ParamSpec]:
                   lo=0.0, hi=10.0, unit="s"),
         ParamSpec("rt_priority", 0, "SCHED_FIFO priority of the executor thread (0: normal "
                   "scheduling)", "int", lo=0, hi=99, read_only=True),
+        ParamSpec("lost_peer_timeout_s", 0.02, "no measurement for this long = lost peer: coil off "
+                  "(the safe state), ERROR on /diagnostics, states re-initialised when measurements "
+                  "return", lo=0.002, hi=1.0, unit="s", read_only=True),
         ParamSpec("diagnostics_period_s", 1.0, "period of /diagnostics", lo=0.1, hi=60.0, unit="s",
                   read_only=True),
     ]
@@ -99,6 +102,7 @@ class ControllerNode(ValidatedNode):
         self._last_diag_t = time.monotonic_ns()
         self._switch_on = False
         self._active = None
+        self._bad_seen = 0
 
         self.pub_cmd = self.create_publisher(JointState, "coil_current", SENSOR_QOS)
         self.pub_r = self.create_publisher(Float64, "residual", SENSOR_QOS)
@@ -109,6 +113,12 @@ class ControllerNode(ValidatedNode):
         self.create_subscription(Range, "gap", self._on_gap, LOOP_READER_QOS)
         self.create_service(Trigger, "~/reset", self._on_reset)
         self.create_timer(gp("diagnostics_period_s").value, self._publish_diagnostics)
+        # lost-peer watchdog: checked every half timeout, off the hot path
+        self.lost_timeout_ns = int(gp("lost_peer_timeout_s").value * 1e9)
+        self.lost = False
+        self.lost_events = 0
+        self._last_rx_mono = 0
+        self.create_timer(gp("lost_peer_timeout_s").value / 2, self._watchdog)
 
         c = JointState()
         c.name = ["coil"]
@@ -160,9 +170,33 @@ class ControllerNode(ValidatedNode):
             self.pub_active.publish(String(data=name))
 
     # ---------------------------------------------------------------- hot path
+    def _watchdog(self) -> None:
+        if self.lost or not self._last_rx_mono:
+            return
+        quiet = time.monotonic_ns() - self._last_rx_mono
+        if quiet > self.lost_timeout_ns:
+            # safe state: coil off (the ball drops onto its support, harmless), nothing integrates
+            self.lost = True
+            self.lost_events += 1
+            self._cmd.effort[0] = self.design.params.current_min_A
+            self.pub_cmd.publish(self._cmd)
+            self._active = "SAFE"
+            self.pub_active.publish(String(data="SAFE"))
+            self.get_logger().error(f"no measurement for {quiet * 1e-6:.1f} ms: lost peer, coil off")
+
+    def _recover(self) -> None:
+        self.lost = False
+        self.stepper.reset()  # fresh states: no integrator kick from before the outage
+        self._switch_on = False
+        self._last_stamp = 0
+        self.get_logger().warning("measurements are back: controller states re-initialised")
+
     def _on_gap(self, msg: Range) -> None:
         t_rx = time.time_ns()
         p0 = time.perf_counter_ns()
+        self._last_rx_mono = time.monotonic_ns()
+        if self.lost:
+            self._recover()
         st = msg.header.stamp
         sns = st.sec * 1_000_000_000 + st.nanosec
         res = self.stepper.step(msg.range, self.reference_m)
@@ -232,6 +266,7 @@ class ControllerNode(ValidatedNode):
             "last_switch_stamp_ns": self.last_switch_stamp_ns, "q_gain": st.q_gain,
             "active_controller": self._active, "mode": st.mode, "rule": st.switch.rule,
             "threshold": st.threshold, "reference_m": self.reference_m,
+            "lost_peer": self.lost, "lost_peer_events": self.lost_events,
         }
 
     def _publish_diagnostics(self) -> None:
@@ -239,14 +274,19 @@ class ControllerNode(ValidatedNode):
         s = DiagnosticStatus()
         s.name = f"{self.get_fully_qualified_name()}: control loop"
         s.hardware_id = "gimc_ros/controller"
-        if d["received"] == 0:
+        if self.lost:
+            s.level, s.message = DiagnosticStatus.ERROR, "lost peer: no measurements, coil off (safe state)"
+        elif d["received"] == 0:
             s.level, s.message = DiagnosticStatus.WARN, "no measurement received yet"
+        elif d["bad_measurements"] > self._bad_seen:
+            s.level, s.message = DiagnosticStatus.WARN, "bad measurements (NaN/inf/out of range) held"
         elif d["rate_hz"] == 0.0:
             s.level, s.message = DiagnosticStatus.STALE, "no measurement in the last period"
         else:
             s.level, s.message = DiagnosticStatus.OK, f"{d['active_controller']} active"
         s.values = [KeyValue(key=k, value=(f"{v:.6g}" if isinstance(v, float) else str(v)))
                     for k, v in d.items()]
+        self._bad_seen = d["bad_measurements"]
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()
         arr.status = [s]

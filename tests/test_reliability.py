@@ -1,0 +1,89 @@
+"""Reliability with the real processes: a lost plant, a lost controller, restarts, bad gaps.
+
+Real time (the subject is the wall clock: detection and recovery times), LOCALHOST discovery,
+one ROS_DOMAIN_ID per test (conftest)."""
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import numpy as np
+
+from test_nodes_e2e import X, assert_levitated, last_diag
+
+REALTIME = ("-p", "timing:=realtime", "-p", "true_state_every:=5")
+
+
+def _wait(pred, timeout, what):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        v = pred()
+        if v:
+            return v
+        time.sleep(0.005)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def _forget(nodes, proc):
+    """A process the test killed on purpose: no longer one whose death is a failure."""
+    nodes.procs = [t for t in nodes.procs if t[1] is not proc]
+
+
+def _active_names(probe):
+    with probe.lock:
+        return [n for _, n in probe.active]
+
+
+def test_lost_plant_safe_state_then_reinitialised_on_return(nodes, probe):
+    plant = nodes.start("plant", *REALTIME)
+    nodes.start("controller")
+    probe.wait_sim(1.5, timeout=60, procs=nodes)
+    assert_levitated(probe, 0.5)
+    n_kill = len(_active_names(probe))
+    os.killpg(plant.pid, signal.SIGKILL)
+    t_kill = time.monotonic()
+    _wait(lambda: "SAFE" in _active_names(probe)[n_kill:], 5.0, "the controller's SAFE state")
+    detect_s = time.monotonic() - t_kill
+    # within the watchdog (20 ms) plus DDS delivery to this probe on a loaded 2-core machine
+    assert detect_s < 0.5, detect_s
+    _wait(lambda: last_diag(probe, "/controller", "lost_peer")[1]["lost_peer"] in (True, "True"), 5.0,
+          "lost_peer on /diagnostics")
+    plant.wait(5)
+    _forget(nodes, plant)
+    # a new plant: the controller re-initialises its states and levitates the ball again
+    n_before = len(_active_names(probe))
+    stamp0 = probe.stamp0
+    nodes.start("plant", *REALTIME)
+    _wait(lambda: probe.stamp0 != stamp0, 30, "the new plant's start event")
+    with probe.lock:
+        probe.states.clear()
+        probe.events[:] = [e for e in probe.events if e.get("kind") == "start"]
+    probe.wait_sim(1.5, timeout=60, procs=nodes)
+    assert_levitated(probe, 0.3)
+    assert "K0" in _active_names(probe)[n_before:]
+    print(f"lost plant detected after {detect_s * 1e3:.1f} ms (wall, at the probe)")
+
+
+def test_lost_controller_plant_reports_drop_reset_and_new_controller_catches(nodes, probe):
+    from std_srvs.srv import Trigger
+
+    nodes.start("plant", *REALTIME)
+    ctl = nodes.start("controller")
+    probe.wait_sim(1.0, timeout=60, procs=nodes)
+    assert_levitated(probe, 0.3)
+    os.killpg(ctl.pid, signal.SIGKILL)
+    t_kill = time.monotonic()
+    _wait(lambda: probe.contacts(), 5.0, "a touch/drop event from the plant")
+    fall_s = time.monotonic() - t_kill
+    ctl.wait(5)
+    _forget(nodes, ctl)
+    nodes.start("controller")
+    time.sleep(3.0)  # the new controller starts and catches the ball from its stop
+    resp = probe.s.call(Trigger, "/plant_sim/reset", Trigger.Request(), timeout=10.0)
+    assert resp is not None and resp.success
+    t_reset = probe.t_sim
+    probe.wait_sim(t_reset + 1.5, timeout=60, procs=nodes)
+    g = probe.gaps(t_reset + 0.5)
+    assert len(g) > 50 and np.max(np.abs(g[:, 1] - X)) < 0.5e-3
+    print(f"ball on a stop {fall_s * 1e3:.0f} ms after the controller died")
