@@ -3,8 +3,8 @@
 Scenarios (``gimc sim --list``):
 
 * ``nominal_step``   -- Fig. 6 / 9: 1 mm step of the reference (gap 5 -> 6 mm) at 0.2 s, Table I plant.
-* ``perturbed_step`` -- Fig. 7 / 10: Table II applied at 0.1 s to a ball levitating at X (mass
-  0.357 -> 0.197 kg and a 1 ms actuator delay), then the 1 mm step at 1.0 s.
+* ``perturbed_step`` -- Fig. 7 / 10: Table II applied at 0.5 s to a ball levitating at X (mass
+  0.357 -> 0.197 kg and a 1 ms actuator delay), then the 1 mm step at 1.5 s.
 * ``stability``      -- Figs. 11-14: ball held at X, a 1.5 ms delay switched on at 0.5 s.
 
 Controllers: ``K0`` and ``K`` alone, ``GIMC`` (Fig. 1, q always applied) and ``GIMC_detector``
@@ -42,8 +42,8 @@ SCENARIOS = {
     s.name: s
     for s in (
         Scenario("nominal_step", "1 mm step, nominal plant (Fig. 6, 9)", 1.2, 0.2, [], 0.2),
-        Scenario("perturbed_step", "Table II (m = 0.197 kg, 1 ms delay) at 0.1 s, 1 mm step at 1.0 s (Fig. 7, 10)",
-                 2.0, 1.0, [(0.1, "mass_kg", PERTURBED_MASS_KG), (0.1, "delay_s", PERTURBED_DELAY_S)], 1.0),
+        Scenario("perturbed_step", "Table II (m = 0.197 kg, 1 ms delay) at 0.5 s, 1 mm step at 1.5 s (Fig. 7, 10)",
+                 2.5, 1.5, [(0.5, "mass_kg", PERTURBED_MASS_KG), (0.5, "delay_s", PERTURBED_DELAY_S)], 1.5),
         Scenario("stability", "ball at X, 1.5 ms delay switched on at 0.5 s (Figs. 11-14)", 3.0, None,
                  [(0.5, "delay_s", STABILITY_DELAY_S)], 0.5, ("K0", "K", "GIMC_detector")),
     )

@@ -63,7 +63,9 @@ class GimcStepper:
     Switching (defaults measured by ``gimc study switching``): ``rule`` of :mod:`detector`;
     ``ramp_s``, the time over which q's gain moves between 0 and 1; ``q_reset``, zero Q's states
     at each switch-on so that q starts from D_Q f rather than from states that ran while K0
-    had the loop.  The paper's hard switch is ``rule='memoryless', ramp_s=0, q_reset=False``.
+    had the loop; ``arm_after_s``, the detector ignores |r| for this long after start or
+    reset (measured: start-up transients of the live service otherwise latch the switch
+    before any fault).  The paper's hard switch is ``rule='memoryless', ramp_s=0, q_reset=False``.
 
     ``step(gap_m, reference_m)``: ``gap_m`` is the measured absolute gap (m); ``reference_m`` the
     set-point as an offset from the operating gap X (m, positive = lower). Returns a
@@ -76,7 +78,7 @@ class GimcStepper:
 
     def __init__(self, design: GimcDesign, threshold: float, mode: str = "auto",
                  rule: str = "latched", off_ratio: float = 0.5, dwell_s: float = 0.5,
-                 ramp_s: float = 0.1, q_reset: bool = True):
+                 ramp_s: float = 0.1, q_reset: bool = True, arm_after_s: float = 0.5):
         self.design = d = design
         if mode not in MODES:
             raise ValueError(f"mode {mode!r} is not one of {MODES}")
@@ -87,6 +89,9 @@ class GimcStepper:
         self.ramp_s = ramp_s
         #: zero Q's states at each switch-on, so q starts from 0 (instead of Q always running)
         self.q_reset = bool(q_reset)
+        #: the detector is armed only this long after start or reset: the model observer and H
+        #: start from the operating point, and start-up transients are not faults
+        self._arm_k = int(round(arm_after_s / self.dt))
         self.gap_op_m = p.gap_op_m
         self.current_op_A = p.current_op_A
         self.gap_lo_m, self.gap_hi_m = p.gap_min_m, p.gap_max_m
@@ -229,7 +234,7 @@ class GimcStepper:
         t = self.k * self.dt
         mode = self.mode
         if mode == "auto":
-            on = self.switch.update(abs_r, t)
+            on = self.switch.update(abs_r, t) if self.k >= self._arm_k else False
         else:
             on = mode == "k"
         if on and self.q_reset and not self.result.switch_on:

@@ -56,7 +56,7 @@ def switching_study(design: GimcDesign, threshold: float, out: Path | None = Non
     traces = {}
     for name, kw in STRATEGIES.items():
         row = {}
-        for lab, sc, t_f, t_end in (("stability", stab, 0.5, None), ("perturbed", pert, 0.1, 1.0)):
+        for lab, sc, t_f, t_end in (("stability", stab, 0.5, None), ("perturbed", pert, 0.5, 1.5)):
             tr = simulate(design, "GIMC_detector", sc, threshold, **kw)
             m = metrics(tr, sc)
             row[lab] = {**_after_fault(tr, t_f, t_end), "switches": m["switches"],
@@ -95,7 +95,7 @@ def _switching_plot(traces, out: Path):
         a = ax[0] if lab == "stability" else ax[1]
         a.plot(tr.t_s, (tr.gap_m - tr.ref_m) * 1e3, lw=1, label=name)
     ax[0].set_title("stability run: 1.5 ms delay at 0.5 s")
-    ax[1].set_title("perturbed plant: Table II at 0.1 s, 1 mm step at 1.0 s")
+    ax[1].set_title("perturbed plant: Table II at 0.5 s, 1 mm step at 1.5 s")
     ax[0].set_ylim(-1, 1)
     ax[1].set_ylim(-3, 3)
     for a in ax:
@@ -235,8 +235,9 @@ def fault_study(design: GimcDesign, threshold: float, out: Path | None = None) -
                                                              for c in ("K0", "K", "GIMC_detector")) + " |")
         lines.append("")
         lines.append("Sensor gain and bias faults move the true gap by design (the loop regulates the "
-                     "*measured* gap); a bias is indistinguishable from a set-point change, so no residual "
-                     "can detect it.")
+                     "*measured* gap). A bias step is seen only through the transient it causes (|r| "
+                     "crosses J_th briefly); a constant bias or a gain error at rest is indistinguishable "
+                     "from a set-point change, so the residual cannot see it.")
         _write(out, "faults", res, lines)
     return res
 

@@ -31,7 +31,7 @@ def test_perturbed_k0_deteriorates_and_detector_switches_and_does_better(results
     assert m["K0"]["settling_time_s"] > 3 * nom["K0"]["settling_time_s"]
     g = m["GIMC_detector"]
     assert g["levitated"] and len(g["switch_times_s"]) == 1
-    assert 0.1 < g["switch_times_s"][0] < 1.0  # after the fault, before the step
+    assert 0.5 < g["switch_times_s"][0] < 1.5  # after the fault, before the step
     assert g["iae"] < m["K0"]["iae"] and g["settling_time_s"] < m["K0"]["settling_time_s"]
 
 
