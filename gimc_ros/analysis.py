@@ -3,7 +3,7 @@
 ``control.margin`` is unreliable on an open-loop-unstable loop with several crossings, so margins
 are read off L(jw) (or L(e^{jw Ts})) sampled on a dense logarithmic grid, each crossing refined
 by linear interpolation in log-frequency, and then checked against closed-loop poles by
-``tests/test_synthesis.py``.
+``tests/test_core_synthesis.py``.
 
 For an open-loop unstable plant the loop tolerates a gain *decrease* down to a lower gain margin
 (below 1, reported as negative dB) and an increase up to an upper one (if any).

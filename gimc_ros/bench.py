@@ -9,7 +9,10 @@ other, and each writes its probes at exit:
   latency from each measurement's stamp to the arrival of the command answering it;
 * controller: the compute time of every control step.
 
-CPU time and peak RSS of each process come from ``os.wait4``. A deadline is *missed* when a tick
+CPU time and peak RSS of each process come from ``os.wait4``. The probes are not identical in
+one respect, and it favours the baseline: our plant measures latency and lateness from the
+*scheduled* instant t0 + k Ts, the baseline from the moment its timer callback runs (it
+stamps each measurement then, as its users do), so its own lateness is not in its latency. A deadline is *missed* when a tick
 starts more than half a period late. Figures are reported as p50 / p99 / p99.9 / max and as
 ratios ours / baseline; on these shared 2-core machines ratios from one run are what counts.
 

@@ -99,8 +99,8 @@ def _controller(args) -> int:
 
     rclpy.init()
     node = Node("controller")
-    k0 = GimcDesign.build().k0
-    p = GimcDesign.build().params
+    design = GimcDesign.build()
+    k0, p = design.k0, design.params
     A, B, C, D = k0.A, k0.B, k0.C, k0.D
     x = np.zeros((k0.order, 1))
     steps = []

@@ -3,8 +3,8 @@
 J_th (7) is the largest |r| the nominal plant (Delta = 0) produces over the admissible inputs.
 We estimate it from nominal closed-loop runs of the nonlinear simulator with K0 in the loop and
 q never applied (so r is what the detector sees before any switch): the sensor-noise model,
-every seed in ``SEEDS``, the reference move the service sees (the 1 mm step, gap 5 -> 6 mm), and loop
-latencies from 0 to the latency budget. J_th = ``MARGIN`` x that maximum.
+every seed in ``SEEDS``, the reference move the service sees (the 1 mm step, gap 5 -> 6 mm), and the loop
+latencies 0 and the latency budget (|r| grows with the latency, so the two ends bound it). J_th = ``MARGIN`` x that maximum.
 
 Measured limitation: moving the ball *up* by 1 mm (6 -> 5 mm, or 5 -> 4 mm) excites the magnet's
 nonlinearity much more, |r| up to about 1.3e-4, three times J_th: such a move switches to K

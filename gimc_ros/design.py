@@ -26,7 +26,8 @@ import control as ct
 import numpy as np
 
 from .analysis import margins
-from .factorization import DSS, detector_filter, plant_observer_gain, place_observer_gain, youla_q
+from .factorization import (DSS, OBSERVER_POLES_RAD_S, detector_filter, place_observer_gain,
+                            plant_observer_gain, youla_q)
 from .plant import NOMINAL, MaglevParams, linear_model
 from .simulator import TS_S
 from .synthesis import WEIGHTS_K, WEIGHTS_K0, Weights, residualize_fast, synthesize
@@ -164,7 +165,7 @@ def report(designs: dict | None = None, p: MaglevParams = NOMINAL, dt: float = T
     gd_ = GimcDesign.build(designs, p, dt)
     out["Q"] = {"order": gd_.q.order, "stable": gd_.q.is_stable(),
                 "poles_z_max_abs": float(np.max(np.abs(np.linalg.eigvals(gd_.q.A))))}
-    out["observer_poles_rad_s"] = [-150.0, -200.0]
+    out["observer_poles_rad_s"] = list(OBSERVER_POLES_RAD_S)
     out["equilibrium_current_A"] = p.current_op_A
     return out
 

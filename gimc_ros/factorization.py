@@ -3,7 +3,7 @@
 All blocks are discrete-time at Ts = 1 ms and use the same plant model, the ZOH discretisation of
 (12), so that the residual f = N~ u - M~ y (4) is zero (to rounding) on the ZOH linear plant.
 
-Conventions (derived, and proved by ``tests/test_gimc.py``):
+Conventions (derived, and proved by ``tests/test_core_gimc.py``):
 
 * negative feedback, e = r - y, u = K0 e; the plant is y = G u with the physical sign of B;
 * G = M~^-1 N~ with [N~ M~] = [A + L C | B + L D, L ; C | D, I]   (17);

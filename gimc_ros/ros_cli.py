@@ -521,7 +521,12 @@ def _cmd_demo(args) -> int:
         metrics["node_exit_codes"] = codes
         _demo_plots(metrics.pop("_traces"), metrics, out)
         (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=_json_default))
-        print(f"wrote {out / 'metrics.json'}, {out / 'demo.png'}")
+        t_fault = metrics.get("fault_time_s")
+        with open(out / "trace.csv", "w") as fh:  # for `gimc study calibration --recording`
+            fh.write("t_s,r,fault\n")
+            for t, r in live.rec_r:
+                fh.write(f"{t:.6f},{r:.9e},{int(t_fault is not None and t >= t_fault)}\n")
+        print(f"wrote {out / 'metrics.json'}, {out / 'demo.png'}, {out / 'trace.csv'}")
         print(json.dumps({k: metrics[k] for k in ("levitated", "switch_times_s", "max_abs_deviation_m",
                                                   "final_rms_error_m") if k in metrics}))
     return 130 if interrupted else rc
@@ -551,7 +556,9 @@ def _demo_metrics(live: _Live, thr: float, t_step: float, t_fault, args) -> dict
         "fault_time_s": t_fault,
         "levitated": bool(len(st) and not touched and np.max(np.abs(err[tail])) < 0.5e-3),
         "contact_events": touched,
-        "switch_times_s": [t for t, n in switches if n != "K0"],
+        # switch-on edges: K0 (or SAFE) -> K0->K, or straight to K when ramp_s = 0
+        "switch_times_s": [t for (t, n), prev in zip(switches, [None] + [n for _, n in switches[:-1]])
+                           if n in ("K0->K", "K") and prev not in ("K0->K", "K")],
         "active_controller_log": switches,
         "max_abs_deviation_m": float(np.max(np.abs(err[st[:, 0] >= t_step]))) if len(st) else None,
         "final_rms_error_m": float(np.sqrt(np.mean(err[tail] ** 2))) if len(st) else None,

@@ -133,8 +133,8 @@ def metrics(tr: Trace, scenario: Scenario, step_m: float = STEP_M) -> dict:
         # (noise alone gives ~2 um; a constant offset, e.g. from a sensor fault, does not count)
         "oscillating": bool(final_std > OSCILLATION_RMS_M),
         "peak_abs_r": float(np.max(np.abs(tr.r))),
-        "switch_times_s": [float(tr.t_s[i]) for i in np.flatnonzero(np.diff(tr.switch.astype(int)) == 1) + 1]
-        + ([0.0] if tr.switch[0] else []),
+        "switch_times_s": ([0.0] if tr.switch[0] else [])
+        + [float(tr.t_s[i]) for i in np.flatnonzero(np.diff(tr.switch.astype(int)) == 1) + 1],
         "switches": int(np.sum(np.diff(tr.switch.astype(int)) != 0) + (1 if tr.switch[0] else 0)),
         "current_min_A": float(np.min(tr.current_A)),
         "current_max_A": float(np.max(tr.current_A)),

@@ -8,7 +8,7 @@ Timing model (the same one the ROS ``plant_sim_node`` uses):
   controller's computation and transport) and takes effect ``delay_s`` later still (the injected
   communication-delay fault). Both are rounded to the internal step ``h = 0.1 ms``, so 1 ms and
   1.5 ms are exact. The coil current is held between commands (zero-order hold). When the delay
-  shrinks mid-run, a newer command supersedes every older one that has not yet taken effect.
+  shrinks mid-run, a newer command supersedes every queued older one due at or after it.
 * The coil driver is unipolar: the applied current is clipped to
   [``current_min_A``, ``current_max_A``] and each clipped command is counted.
 * The gap is confined to [``gap_min_m``, ``gap_max_m``]: touching the magnet or dropping onto the
@@ -84,19 +84,24 @@ class MaglevSimulator:
         self._noise_i = 0
         self.events: list[Event] = []
         self.saturated_commands = 0
-        self.reset(gap_m)
-
-    # -- state ------------------------------------------------------------------------------
-    def reset(self, gap_m: float | None = None, current_A: float | None = None) -> None:
-        """Ball at rest at ``gap_m`` (default X), coil at ``current_A`` (default equilibrium)."""
-        self.gap_m = self.p.gap_op_m if gap_m is None else float(gap_m)
-        self.vel_m_s = 0.0
-        self.current_A = self.p.equilibrium_current_A(self.gap_m) if current_A is None else current_A
         self.substep = 0
         self._q_at = [0] * QUEUE_LEN
         self._q_val = [0.0] * QUEUE_LEN
         self._q_head = 0
         self._q_n = 0
+        self.reset(gap_m)
+
+    # -- state ------------------------------------------------------------------------------
+    def reset(self, gap_m: float | None = None, current_A: float | None = None) -> None:
+        """Ball at rest at ``gap_m`` (default X), coil at ``current_A`` (default: the equilibrium
+        current for the present mass and coil gain). The clock keeps running and queued commands
+        stay queued: a reset is an event in the run, not a new run."""
+        self.gap_m = self.p.gap_op_m if gap_m is None else float(gap_m)
+        self.vel_m_s = 0.0
+        if current_A is None:
+            current_A = (self.gap_m + self.p.x0_m) * math.sqrt(
+                self.mass_kg * G_M_S2 / (self.coil_gain * self.p.k_Nm2_A2))
+        self.current_A = current_A
         self.contact: str | None = None  # 'touch' / 'drop' while resting on a stop
 
     @property

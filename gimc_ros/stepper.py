@@ -24,7 +24,8 @@ Measured with placed L_k, anti-windup removes the overshoot of large downward st
 upward steps hit the magnet, so it is not the default.
 
 All the above is two matrix-vector products on preallocated buffers: ``out = C_out v`` gives
-(f, r, q, u0) from v = [x; y; r_ref; u_a; g q], then ``x^+ = Phi v``.  No array is allocated
+(f, r, q, u0) from v = [x; y; r_ref; u_a], then ``x^+ = Phi v`` (q enters the states only
+through u_a, see "Saturation").  No array is allocated
 per step.
 """
 from __future__ import annotations
@@ -105,11 +106,11 @@ class GimcStepper:
         so = slice(nk, nk + no)
         sq = slice(nk + no, nk + no + nq)
         sh = slice(nk + no + nq, n)
-        iy, ir, iu, igq = n, n + 1, n + 2, n + 3
+        iy, ir, iu = n, n + 1, n + 2
         self.n = n
-        self._iy, self._ir, self._iu, self._igq = iy, ir, iu, igq
+        self._iy, self._ir, self._iu = iy, ir, iu
 
-        Cout = np.zeros((4, n + 4))
+        Cout = np.zeros((4, n + 3))
         # f = C xo - y
         Cout[0, so] = G.C[0]
         Cout[0, iy] = -1.0
@@ -123,7 +124,7 @@ class GimcStepper:
         Cout[3, iy] = -K0.D[0, 0]
         Cout[3, ir] = K0.D[0, 0]
 
-        Phi = np.zeros((n, n + 4))
+        Phi = np.zeros((n, n + 3))
         # K0 block in observer form, driven by the *applied* current (anti-windup, see class doc):
         # x_k^+ = (A_k + L_k C_k) x_k + (B_k + L_k D_k) e - L_k u_a
         Bkh = K0.B[:, 0] + d.Lk[:, 0] * K0.D[0, 0]
@@ -142,7 +143,7 @@ class GimcStepper:
         Phi[sh, sh] += H.A
         self._Cout = Cout
         self._Phi = Phi
-        self._v = [np.zeros(n + 4), np.zeros(n + 4)]
+        self._v = [np.zeros(n + 3), np.zeros(n + 3)]
         self._x_next = [self._v[1][:n], self._v[0][:n]]  # views: x^+ of buffer i goes to the other
         self._sq = sq
         self._qd = float(Q.D[0, 0])
@@ -205,11 +206,11 @@ class GimcStepper:
     def linear_map(self, g: float) -> "DSS":
         """The stepper's own matrices as one LTI system [y, r_ref] -> [u, f] with the switch held
         at gain ``g`` (0: K0, 1: K) and no current limit: what the tests check against (2)."""
-        n, iy, ir, iu, igq = self.n, self._iy, self._ir, self._iu, self._igq
+        n, iy, ir, iu = self.n, self._iy, self._ir, self._iu
         C, P = self._Cout, self._Phi
         cu = C[3] + g * C[2]  # u as a row over v
-        A = P[:, :n] + np.outer(P[:, iu], cu[:n]) + g * np.outer(P[:, igq], C[2, :n])
-        B = np.column_stack([P[:, j] + P[:, iu] * cu[j] + g * P[:, igq] * C[2, j] for j in (iy, ir)])
+        A = P[:, :n] + np.outer(P[:, iu], cu[:n])
+        B = np.column_stack([P[:, j] + P[:, iu] * cu[j] for j in (iy, ir)])
         Cm = np.vstack([cu[:n], C[0, :n]])
         D = np.array([[cu[iy], cu[ir]], [C[0, iy], C[0, ir]]])
         return DSS(A, B, Cm, D, self.dt)
@@ -253,7 +254,6 @@ class GimcStepper:
             u = self.u_hi
             self.saturated += 1
         v[self._iu] = u
-        v[self._igq] = g * q
         np.dot(self._Phi, v, out=self._x_next[self._cur])
         self._cur ^= 1
         self.k += 1

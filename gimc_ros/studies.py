@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .calibration import MARGIN
 from .design import GimcDesign, load_threshold
 from .plant import PERTURBED_DELAY_S, PERTURBED_MASS_KG, STABILITY_DELAY_S
 from .scenarios import SCENARIOS, Scenario, metrics, simulate
@@ -137,7 +138,7 @@ def calibration_study(design: GimcDesign, threshold: float, out: Path | None = N
             row.append(float(t[hit[0]] - 0.5) if len(hit) else None)
         delays[fname] = row
     res = {"thresholds": CAL_THRESHOLDS.tolist(), "false_alarm_rate": far, "detection_delay_s": delays,
-           "offline": {"nominal_max_abs_r": float(peaks.max()), "J_th": 1.5 * float(peaks.max()), "runs": len(peaks)},
+           "offline": {"nominal_max_abs_r": float(peaks.max()), "J_th": MARGIN * float(peaks.max()), "runs": len(peaks)},
            "J_th_in_use": threshold}
     if recording is not None:
         res["recording"] = threshold_from_recording(recording)
@@ -160,8 +161,8 @@ def calibration_study(design: GimcDesign, threshold: float, out: Path | None = N
         fig.savefig(out / "calibration.png", dpi=110)
         plt.close(fig)
         i = int(np.argmin(np.abs(CAL_THRESHOLDS - threshold)))
-        lines = [f"J_th in use {threshold:.3e} m; offline estimate by (7): 1.5 x {peaks.max():.3e} = "
-                 f"{1.5 * peaks.max():.3e} m over {len(peaks)} nominal runs.", "",
+        lines = [f"J_th in use {threshold:.3e} m; offline estimate by (7): {MARGIN} x {peaks.max():.3e} = "
+                 f"{MARGIN * peaks.max():.3e} m over {len(peaks)} nominal runs.", "",
                  "| threshold (m) | false-alarm rate | " + " | ".join(f"delay: {f} (s)" for f in delays) + " |",
                  "|---|---|" + "---|" * len(delays)]
         for j in sorted({0, i - 4, i - 2, i, i + 2, i + 4, len(CAL_THRESHOLDS) - 1}):
@@ -176,10 +177,10 @@ def calibration_study(design: GimcDesign, threshold: float, out: Path | None = N
     return res
 
 
-def threshold_from_recording(path: Path, margin: float = 1.5) -> dict:
+def threshold_from_recording(path: Path, margin: float = MARGIN) -> dict:
     """J_th by (7) from a recording of the live service on the nominal plant: a CSV with a
-    column ``r`` (or ``abs_r``), as written by ``gimc demo`` (``trace.csv``; only rows before
-    any fault, column ``fault`` == 0, if present)."""
+    column ``r`` (or ``abs_r``), as ``gimc demo`` writes it (``trace.csv``; only rows with
+    column ``fault`` == 0, if present, i.e. before the delay is injected)."""
     import csv
 
     with open(path, newline="") as fh:
@@ -219,10 +220,11 @@ def fault_study(design: GimcDesign, threshold: float, out: Path | None = None) -
             m = metrics(simulate(design, c, sc, threshold), sc)
             # sensor faults move the true gap on purpose: survival = no contact, no oscillation
             up = not m["contact_events"]
+            after = [t for t in m["switch_times_s"] if t >= 0.5]  # a switch before the fault is a false alarm
             row[c] = {"survives": up and not m["oscillating"], "levitated": up,
                       "oscillating": m["oscillating"], "max_abs_deviation_m": m["max_abs_deviation_m"],
-                      "detected": bool(m["switch_times_s"]),
-                      "switch_s": m["switch_times_s"][0] if m["switch_times_s"] else None}
+                      "detected": bool(after), "false_alarm": len(after) < len(m["switch_times_s"]),
+                      "switch_s": after[0] if after else None}
         res[fname] = row
     if out is not None:
         lines = ["| fault (at 0.5 s) | K0 | K | GIMC detects | GIMC survives | GIMC switch (s) | peak dev K0 / K / GIMC (mm) |",

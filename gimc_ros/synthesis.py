@@ -99,7 +99,10 @@ def hinfsyn_bounded(P: ct.StateSpace, timeout_s: float = 60.0) -> tuple[ct.State
         if not parent.poll(timeout_s):
             proc.kill()
             raise SynthesisTimeout(f"hinfsyn did not finish within {timeout_s} s")
-        status, payload, gam = parent.recv()
+        try:
+            status, payload, gam = parent.recv()
+        except EOFError:  # the child died without a word (e.g. a crash inside slycot)
+            status, payload, gam = "err", f"child process ended with code {proc.exitcode}", None
     finally:
         proc.join(5)
         if proc.is_alive():
@@ -114,7 +117,7 @@ def residualize_fast(K: ct.StateSpace, limit_rad_s: float = 1e6) -> ct.StateSpac
     ev, T = np.linalg.eig(K.A)
     if np.all(np.abs(ev) <= limit_rad_s):
         return K
-    # real modal form: eigenvalues are real here; fall back to Schur if not
+    # real modal form: the eigenvalues are real here; complex fast modes are refused
     order = np.argsort(np.abs(ev))
     if np.iscomplexobj(ev) and np.any(np.abs(ev.imag) > 0):
         raise ValueError("complex fast modes are not handled")

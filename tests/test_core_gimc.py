@@ -55,6 +55,26 @@ def test_coprime_factors_reproduce_the_plant(design):
         assert N / M == pytest.approx(g, rel=1e-9)
 
 
+@pytest.mark.parametrize("mode,which", [("k", "k"), ("k0", "k0")])
+def test_step_itself_is_K_or_K0_in_the_time_domain(design, mode, which):
+    """The real-time step (not only linear_map): with the switch held, its u for an arbitrary y
+    sequence equals K (or K0) driven by e = -y, sample by sample."""
+    st = GimcStepper(design, 1.0, mode=mode, ramp_s=0.0)
+    ctl = getattr(design, which)
+    X, I = design.params.gap_op_m, design.params.current_op_A
+    y = 1e-6 * np.random.default_rng(3).standard_normal(2000)  # small: the driver never clips
+    x = np.zeros(ctl.order)
+    err = umax = 0.0
+    for yk in y:
+        e = -yk
+        u_ref = float((ctl.C @ x)[0] + ctl.D[0, 0] * e)
+        x = ctl.A @ x + ctl.B[:, 0] * e
+        u = st.step(X + yk, 0.0).current_A - I
+        err, umax = max(err, abs(u - u_ref)), max(umax, abs(u_ref))
+    assert st.saturated == 0 and umax > 1e-3
+    assert err <= 1e-9 * umax
+
+
 @pytest.mark.parametrize("mode", ["k0", "k", "auto"])
 def test_residual_is_zero_on_the_linear_nominal_zoh_plant(design, mode):
     G = design.plant
@@ -69,7 +89,8 @@ def test_residual_is_zero_on_the_linear_nominal_zoh_plant(design, mode):
         x = G.A @ x + G.B[:, 0] * (res.current_A - I)
     assert ymax > 0.9e-3  # the step really moved the plant
     assert fmax < 1e-12 * 1e3 * ymax  # zero to rounding
-    assert st.switch.switches == 0
+    if mode == "auto":  # threshold 1e-12: any residual above rounding would switch
+        assert st.switch.switches == 0
 
 
 def test_step_allocates_nothing():

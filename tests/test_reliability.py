@@ -60,7 +60,7 @@ def test_lost_plant_safe_state_then_reinitialised_on_return(nodes, probe):
         probe.states.clear()
         probe.events[:] = [e for e in probe.events if e.get("kind") == "start"]
     probe.wait_sim(1.5, timeout=60, procs=nodes)
-    assert_levitated(probe, 0.3)
+    assert_levitated(probe, 0.3, min_samples=40)  # the probe's best-effort reader may drop some
     assert "K0" in _active_names(probe)[n_before:]
     print(f"lost plant detected after {detect_s * 1e3:.1f} ms (wall, at the probe)")
 
@@ -86,4 +86,7 @@ def test_lost_controller_plant_reports_drop_reset_and_new_controller_catches(nod
     probe.wait_sim(t_reset + 1.5, timeout=60, procs=nodes)
     g = probe.gaps(t_reset + 0.5)
     assert len(g) > 50 and np.max(np.abs(g[:, 1] - X)) < 0.5e-3
+    # the controller's commands really act after the reset (a reset that broke the command
+    # timing left the coil at its reset current while the ball sat at X for seconds)
+    assert np.std(g[:, 3]) > 1e-3, f"applied current constant after the reset: {np.std(g[:, 3])}"
     print(f"ball on a stop {fall_s * 1e3:.0f} ms after the controller died")

@@ -4,7 +4,7 @@ per gap measurement, run in the subscription callback as soon as the measurement
 Topics (relative names except /diagnostics):
 
 =====================  ===============================  =========================================
-``gap``                sensor_msgs/msg/Range            sub (best effort, depth 1)
+``gap``                sensor_msgs/msg/Range            sub (best effort, keeps 10: LOOP_READER_QOS)
 ``coil_current``       sensor_msgs/msg/JointState       pub (best effort, depth 1): name ['coil'],
                                                         effort [absolute current, A], stamp =
                                                         the measurement's stamp, echoed
@@ -119,6 +119,12 @@ class ControllerNode(ValidatedNode):
         self.lost_events = 0
         self._last_rx_mono = 0
         self.create_timer(gp("lost_peer_timeout_s").value / 2, self._watchdog)
+        self.plant_lockstep = False
+        self.create_subscription(String, "events", self._on_plant_event, LATCHED_QOS)
+        off = JointState()
+        off.name = ["coil"]
+        off.effort = [float(self.design.params.current_min_A)]
+        self._cmd_off = off
 
         c = JointState()
         c.name = ["coil"]
@@ -170,16 +176,23 @@ class ControllerNode(ValidatedNode):
             self.pub_active.publish(String(data=name))
 
     # ---------------------------------------------------------------- hot path
+    def _on_plant_event(self, msg: String) -> None:
+        # the plant's latched 'start' event says how it keeps time: in lockstep the pace of the
+        # measurements is the machine's, not the wall clock's, so silence is not a lost peer
+        if '"start"' in msg.data:
+            self.plant_lockstep = '"lockstep"' in msg.data
+
     def _watchdog(self) -> None:
-        if self.lost or not self._last_rx_mono:
+        if self.lost or not self._last_rx_mono or self.plant_lockstep:
             return
         quiet = time.monotonic_ns() - self._last_rx_mono
         if quiet > self.lost_timeout_ns:
             # safe state: coil off (the ball drops onto its support, harmless), nothing integrates
             self.lost = True
             self.lost_events += 1
-            self._cmd.effort[0] = self.design.params.current_min_A
-            self.pub_cmd.publish(self._cmd)
+            off = self._cmd_off
+            off.header.stamp = self.get_clock().now().to_msg()  # answers no sample
+            self.pub_cmd.publish(off)
             self._active = "SAFE"
             self.pub_active.publish(String(data="SAFE"))
             self.get_logger().error(f"no measurement for {quiet * 1e-6:.1f} ms: lost peer, coil off")

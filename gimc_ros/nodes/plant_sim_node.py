@@ -9,7 +9,8 @@ Topics (names relative, so a namespace applies):
                                                    physical limits. QoS: best effort, depth 1.
 ``coil_current``   sensor_msgs/msg/JointState      sub. name ['coil'], effort [current_A],
                                                    header.stamp = the echoed stamp of the gap
-                                                   sample it answers. QoS: best effort, depth 1.
+                                                   sample it answers. QoS: best effort, keeps 10
+                                                   (LOOP_READER_QOS, see common.py).
 ``true_state``     sensor_msgs/msg/JointState      pub, every ``true_state_every`` samples:
                                                    position [true gap], velocity [gap rate],
                                                    effort [applied current]; stamp = t_k.
@@ -74,11 +75,11 @@ from .common import (DIAG_QOS, LATCHED_QOS, LOOP_READER_QOS, SENSOR_QOS, TS_NS, 
                      sleep_until_ns, spin_until_shutdown, stamp_ns, tune_thread_for_latency)
 
 RING = 4096
-#: the loop sleeps (clock_nanosleep, absolute) until this long before a deadline, spins to
-#: ADVANCE_LEAD_NS before it, integrates the sample, and spins to the deadline to publish: the
-#: kernel's wake-up latency (~40 us here) and the integration (~20 us) leave the latency path
-SLEEP_LEAD_NS = 150_000
-ADVANCE_LEAD_NS = 50_000  #: half the simulator's 0.1 ms step: see _run  # samples of history kept for answered-flags and latency statistics
+#: the loop sleeps (clock_nanosleep, absolute, GIL released) until ADVANCE_LEAD_NS before a
+#: deadline, integrates the sample, and spins the few microseconds left to publish on the
+#: deadline: the kernel's wake-up latency and the ~20 us integration leave the latency path.
+#: Half the simulator's 0.1 ms step, so the timing model stays exact (see _run).
+ADVANCE_LEAD_NS = 50_000  # samples of history kept for answered-flags and latency statistics
 RUNTIME = ("mass_kg", "delay_s", "noise_std_m", "force_disturbance_N", "sensor_gain", "sensor_bias_m",
            "coil_gain")
 
@@ -317,9 +318,7 @@ class PlantSimNode(ValidatedNode):
                 # Exact: a command arriving in the last half substep (50 us) would round to t_k
                 # in the timing model, and after the advance it is applied at t_k.
                 deadline = t0_mono + k * P
-                sleep_until_ns(deadline - SLEEP_LEAD_NS)
-                while mono() < deadline - ADVANCE_LEAD_NS:
-                    pass
+                sleep_until_ns(deadline - ADVANCE_LEAD_NS)
             with self._lock:
                 if k > 0:
                     sim.advance()
@@ -429,7 +428,9 @@ class PlantSimNode(ValidatedNode):
         st = DiagnosticStatus()
         st.name = f"{self.get_fully_qualified_name()}: plant loop"
         st.hardware_id = "gimc_ros/plant_sim"
-        if d["contact"] != "none":
+        if not self._thread.is_alive() and not self._stop.is_set():
+            st.level, st.message = DiagnosticStatus.ERROR, "plant loop thread died (see the log)"
+        elif d["contact"] != "none":
             st.level, st.message = DiagnosticStatus.WARN, f"ball on a stop ({d['contact']})"
         elif d["timeouts"] or d["late_ticks"]:
             st.level, st.message = DiagnosticStatus.OK, "running (some late ticks / timeouts)"
