@@ -45,7 +45,7 @@ def test_lost_plant_safe_state_then_reinitialised_on_return(nodes, probe):
     t_kill = time.monotonic()
     _wait(lambda: "SAFE" in _active_names(probe)[n_kill:], 5.0, "the controller's SAFE state")
     detect_s = time.monotonic() - t_kill
-    # within the watchdog (20 ms) plus DDS delivery to this probe on a loaded 2-core machine
+    # within the watchdog (100 ms) plus DDS delivery to this probe on a loaded 2-core machine
     assert detect_s < 0.5, detect_s
     _wait(lambda: last_diag(probe, "/controller", "lost_peer")[1]["lost_peer"] in (True, "True"), 5.0,
           "lost_peer on /diagnostics")

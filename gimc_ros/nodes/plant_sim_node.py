@@ -18,7 +18,10 @@ Topics (names relative, so a namespace applies):
 ``events``         std_msgs/msg/String             pub, JSON {"t_s", "kind", "gap_m"} for
                                                    touch/drop/release; also kinds "start"
                                                    (stamp0_ns: stamp of sample 0, so t_sim =
-                                                   stamp - stamp0), "param" and "reset". QoS: reliable, transient local,
+                                                   stamp - stamp0 - the skipped_s of every
+                                                   "stall" so far), "param", "reset", "stall"
+                                                   (this process stalled > 5 ms: the schedule
+                                                   moved on by skipped_s, not replayed). QoS: reliable, transient local,
                                                    depth 50.
 ``/diagnostics``   diagnostic_msgs/DiagnosticArray pub, ~1 Hz: samples published, commands
                                                    received/answered, lockstep timeouts, late
@@ -79,7 +82,9 @@ RING = 4096
 #: deadline, integrates the sample, and spins the few microseconds left to publish on the
 #: deadline: the kernel's wake-up latency and the ~20 us integration leave the latency path.
 #: Half the simulator's 0.1 ms step, so the timing model stays exact (see _run).
-ADVANCE_LEAD_NS = 50_000  # samples of history kept for answered-flags and latency statistics
+ADVANCE_LEAD_NS = 50_000
+#: a tick this late means the simulator's own process stalled: see _run
+STALL_NS = 5_000_000  # samples of history kept for answered-flags and latency statistics
 RUNTIME = ("mass_kg", "delay_s", "noise_std_m", "force_disturbance_N", "sensor_gain", "sensor_bias_m",
            "coil_gain")
 
@@ -159,6 +164,8 @@ class PlantSimNode(ValidatedNode):
         self.unmatched = 0  # commands whose stamp matches no recent sample
         self.timeouts = 0
         self.late_ticks = 0  # realtime: ticks that woke more than Ts/2 after their deadline
+        self.stall_skips = 0  # times the schedule was shifted after a stall of this process
+        self.stall_skipped_ns = 0
         self.max_lateness_ns = 0
         self.max_lateness_k = -1
         self._flags = bytearray(RING)
@@ -245,7 +252,12 @@ class PlantSimNode(ValidatedNode):
             j = (stamp_ns(msg.header.stamp) - self._t0_wall + P // 2) // P
             k = self._k
             if not (0 <= k - j < RING):
+                # answers no recent sample (e.g. the controller's coil-off on a lost peer): in
+                # real time the coil driver applies it like any command; lockstep ignores it
                 self.unmatched += 1
+                if not self.lockstep:
+                    lat = (now - (self._t0_mono + self.sim.sample * P)) * 1e-9 * self._sim_per_wall
+                    self.sim.command(current, lat if lat > 0.0 else 0.0)
                 return
             first = not self._flags[j % RING]
             if self.lockstep:
@@ -319,6 +331,24 @@ class PlantSimNode(ValidatedNode):
                 # in the timing model, and after the advance it is applied at t_k.
                 deadline = t0_mono + k * P
                 sleep_until_ns(deadline - ADVANCE_LEAD_NS)
+                over = mono() - deadline
+                stalled = over > STALL_NS
+                if stalled:
+                    # the simulator itself stalled (the host, not the plant): do not replay the
+                    # missed ticks in a burst the controller cannot follow; shift the schedule
+                    # (sample times and stamps) by whole periods and count the skip
+                    skip = (over // P + 1) * P
+                    t0_mono += skip
+                    with self._lock:
+                        self._t0_mono = t0_mono
+                        self._t0_wall += skip
+                        self.stall_skips += 1
+                        self.stall_skipped_ns += skip
+                    t0_wall = self._t0_wall
+                    deadline += skip
+                    self._event({"kind": "stall", "t_s": sim.t_s, "late_s": over * 1e-9,
+                                 "skipped_s": skip * 1e-9})
+                    sleep_until_ns(deadline - ADVANCE_LEAD_NS)
             with self._lock:
                 if k > 0:
                     sim.advance()
@@ -341,7 +371,7 @@ class PlantSimNode(ValidatedNode):
             if not lockstep:
                 while mono() < deadline:
                     pass
-                late = mono() - deadline
+                late = over if stalled else mono() - deadline  # a stall counts as its lateness
                 self._late[k % RING] = late
                 if probe_late is not None:
                     probe_late.put(k, late)
@@ -404,6 +434,7 @@ class PlantSimNode(ValidatedNode):
             self._lat_seen = self._lat_n
             d = {"published": self.published, "commands": self.commands, "answered": self.answered,
                  "unmatched": self.unmatched, "timeouts": self.timeouts, "late_ticks": self.late_ticks,
+                 "stall_skips": self.stall_skips, "stall_skipped_ms": self.stall_skipped_ns * 1e-6,
                  "max_tick_lateness_us": self.max_lateness_ns * 1e-3,
                  "max_tick_lateness_sample": self.max_lateness_k, "t_sim_s": self.sim.t_s,
                  "gap_m": self.sim.gap_m, "contact": self.sim.contact or "none",
