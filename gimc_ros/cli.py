@@ -4,7 +4,7 @@
     gimc sim --list | --scenario NAME|all --out DIR   the paper's experiments, offline
     gimc latency [--json]                   the timing model: latency budget study
     gimc bench-step [--steps N]             p50/p99 time of one GIMC step
-    gimc study NAME|all --out DIR           switching, calibration, faults, sweep, bode
+    gimc study NAME|all --out DIR           scenarios, switching, calibration, faults, sweep, bode
     gimc bench [--duration S] [--rate HZ] [--hog] [--sweep] [--json]   the real loop vs plain rclpy
 
 The ROS 2 subcommands (demo, param, echo, monitor) come from :mod:`gimc_ros.ros_cli`.
@@ -59,8 +59,7 @@ def cmd_design(args) -> int:
 
 def cmd_sim(args) -> int:
     from .design import GimcDesign, load_threshold
-    from .plots import scenario_figure
-    from .scenarios import SCENARIOS, metrics, simulate
+    from .scenarios import SCENARIOS, run_scenarios
 
     if args.list:
         for s in SCENARIOS.values():
@@ -71,28 +70,26 @@ def cmd_sim(args) -> int:
         if n not in SCENARIOS:
             print(f"unknown scenario {n!r}; choose from {list(SCENARIOS)} or 'all'", file=sys.stderr)
             return 2
-    design = GimcDesign.build()
     thr = load_threshold() if args.threshold is None else args.threshold
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    all_metrics = {}
-    for n in names:
-        sc = SCENARIOS[n]
-        traces = {c: simulate(design, c, sc, thr, latency_s=args.latency) for c in sc.controllers}
-        mets = {c: metrics(tr, sc) for c, tr in traces.items()}
-        all_metrics[n] = mets
-        png = scenario_figure(n, traces, thr, out, sc.description)
-        print(f"== {n}: {sc.description}  -> {png}")
-        print(f"   {'controller':14s} {'levitated':>9s} {'oscill.':>7s} {'overshoot%':>10s} {'rise s':>7s} {'settle s':>8s} "
-              f"{'IAE':>9s} {'max|dev| mm':>11s} {'peak|r|':>9s}  switches at (s)")
-        for c, m in mets.items():
-            print(f"   {c:14s} {str(m['levitated']):>9s} {str(m['oscillating']):>7s} {_fmt(m['overshoot_pct']):>10s} "
-                  f"{_fmt(m['rise_time_s']):>7s} {_fmt(m['settling_time_s']):>8s} {m['iae']:9.3e} "
-                  f"{m['max_abs_deviation_m'] * 1e3:11.3f} {m['peak_abs_r']:9.2e}  {m['switch_times_s'][:4]}")
+    all_metrics = run_scenarios(GimcDesign.build(), thr, out, names, args.latency)
+    for n, mets in all_metrics.items():
+        print(f"== {n}: {SCENARIOS[n].description}  -> {out / (n + '.png')}")
+        print(scenario_table(mets))
     payload = all_metrics[names[0]] if len(names) == 1 else all_metrics
     (out / "metrics.json").write_text(json.dumps(payload, indent=2))
     print(f"wrote {out / 'metrics.json'}")
     return 0
+
+
+def scenario_table(mets: dict) -> str:
+    lines = [f"   {'controller':14s} {'levitated':>9s} {'oscill.':>7s} {'overshoot%':>10s} {'rise s':>7s} "
+             f"{'settle s':>8s} {'IAE':>9s} {'max|dev| mm':>11s} {'peak|r|':>9s}  switches at (s)"]
+    for c, m in mets.items():
+        lines.append(f"   {c:14s} {str(m['levitated']):>9s} {str(m['oscillating']):>7s} {_fmt(m['overshoot_pct']):>10s} "
+                     f"{_fmt(m['rise_time_s']):>7s} {_fmt(m['settling_time_s']):>8s} {m['iae']:9.3e} "
+                     f"{m['max_abs_deviation_m'] * 1e3:11.3f} {m['peak_abs_r']:9.2e}  {m['switch_times_s'][:4]}")
+    return "\n".join(lines)
 
 
 def cmd_latency(args) -> int:
@@ -233,7 +230,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench_step)
     p = sub.add_parser("study", help="studies beyond the paper: tables and plots")
-    p.add_argument("name", help="switching | calibration | faults | sweep | bode | all")
+    p.add_argument("name", help="scenarios | switching | calibration | faults | sweep | bode | all")
     p.add_argument("--out", default="out/study")
     p.add_argument("--recording", default=None, help="CSV trace of the live service for the calibration study")
     p.set_defaults(func=cmd_study)

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .design import GimcDesign
-from .plant import NOMINAL, PERTURBED_DELAY_S, PERTURBED_MASS_KG, STABILITY_DELAY_S
+from .plant import PERTURBED_DELAY_S, PERTURBED_MASS_KG, STABILITY_DELAY_S
 from .simulator import TS_S, MaglevSimulator, SimConfig
 from .stepper import GimcStepper, LtiStepper
 
@@ -155,3 +155,21 @@ def metrics(tr: Trace, scenario: Scenario, step_m: float = STEP_M) -> dict:
         m["rise_time_s"] = None
         m["settling_time_s"] = None
     return m
+
+
+def run_scenarios(design: GimcDesign, threshold: float, out, names=None, latency_s: float = 0.0) -> dict:
+    """Simulate every controller of each scenario, write ``out/<scenario>.png`` (gap, current,
+    |r| against J_th, switching instants) and return {scenario: {controller: metrics}}."""
+    from pathlib import Path
+
+    from .plots import scenario_figure
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    res = {}
+    for n in names or list(SCENARIOS):
+        sc = SCENARIOS[n]
+        traces = {c: simulate(design, c, sc, threshold, latency_s=latency_s) for c in sc.controllers}
+        res[n] = {c: metrics(tr, sc) for c, tr in traces.items()}
+        scenario_figure(n, traces, threshold, out, sc.description)
+    return res

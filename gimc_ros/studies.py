@@ -321,7 +321,21 @@ def bode_study(design: GimcDesign, threshold: float, out: Path | None = None) ->
     return {"omega_rad_s": [float(w[0]), float(w[-1])], "curves": list(curves)}
 
 
-STUDIES = {"switching": switching_study, "calibration": calibration_study, "faults": fault_study,
+def scenario_study(design: GimcDesign, threshold: float, out: Path | None = None) -> dict:
+    """The paper's experiments (``gimc sim --scenario all``): plots and metrics of every scenario."""
+    from .cli import scenario_table
+    from .scenarios import run_scenarios
+
+    res = run_scenarios(design, threshold, out if out is not None else Path("out/study"))
+    if out is not None:
+        lines = []
+        for n, mets in res.items():
+            lines += [f"{n}: {SCENARIOS[n].description} ({n}.png)", "```", scenario_table(mets), "```", ""]
+        _write(out, "scenarios", res, lines)
+    return res
+
+
+STUDIES = {"scenarios": scenario_study, "switching": switching_study, "calibration": calibration_study, "faults": fault_study,
            "sweep": sweep_study, "bode": bode_study}
 
 

@@ -10,6 +10,7 @@ controller:
     mode: auto            # 'auto' (the detector switch decides), 'k0' (K0 only), 'k' (q always on: K)
     reference_m: 0.0      # [-2e-3, 3e-3] m  set-point as an offset from X = 5 mm, positive = bigger gap
     rule: latched         # switch rule: memoryless (the paper's), latched, hysteresis, backoff
+    q_reset: true         # zero Q's states at switch-on (false: Q always running, the paper's structure)
     ramp_s: 0.1           # [0, 10] s  time for q's gain to move between 0 and 1 on a switch
     # --- read-only ---------------------------------------------------------------------------
     lost_peer_timeout_s: 0.1    # [0.002, 1] s  no measurement this long: coil off (safe state), ERROR

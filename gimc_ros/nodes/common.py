@@ -387,3 +387,23 @@ def spin_until_shutdown(node: Node, executor, stop: threading.Event, on_stop=Non
         except Exception:  # noqa: BLE001
             pass
         rclpy.try_shutdown()
+
+
+def serve(node: Node, ours, stop: threading.Event, rt_priority: int, probes=None, on_stop=None) -> int:
+    """The tail of both nodes' ``main``: tune the executor thread, spin until shutdown, then
+    write ``probes()`` to ``--stats-out`` if asked (taken after ``on_stop``, before teardown)."""
+    tune_thread_for_latency(rt_priority, node.get_logger())
+    ex = make_executor(ours.executor)
+    node.get_logger().info(f"executor: {ours.executor}")
+    out = {}
+
+    def _stop():
+        if on_stop is not None:
+            on_stop()
+        if ours.stats_out and probes is not None:
+            out.update(probes())
+
+    spin_until_shutdown(node, ex, stop, on_stop=_stop)
+    if ours.stats_out:
+        write_stats(ours.stats_out, out)
+    return 0

@@ -45,8 +45,7 @@ from gimc_ros.detector import SWITCH_RULES
 from gimc_ros.stepper import MODES, GimcStepper
 
 from .common import (DIAG_QOS, LATCHED_QOS, LOOP_READER_QOS, SENSOR_QOS, TS_NS, ParamSpec,
-                     RunProbe, ValidatedNode, init_rclpy, make_executor, parse_node_args,
-                     percentiles_us, spin_until_shutdown, tune_thread_for_latency, write_stats)
+                     RunProbe, ValidatedNode, init_rclpy, parse_node_args, percentiles_us, serve)
 
 RING = 4096
 MISSED_GAP_NS = TS_NS * 3 // 2
@@ -62,6 +61,8 @@ def controller_specs(threshold: float) -> list[ParamSpec]:
                   "gap): 0.001 commands the 1 mm step", lo=-2e-3, hi=3e-3, unit="m"),
         ParamSpec("rule", "latched", "switch rule: memoryless (paper), latched, hysteresis, backoff; changing "
                   "it re-arms the switch", "str", choices=SWITCH_RULES),
+        ParamSpec("q_reset", True, "zero Q's states at each switch-on (true) or keep them running "
+                  "while K0 has the loop (false, the paper's structure)", "bool"),
         ParamSpec("ramp_s", 0.1, "time over which q's gain moves between 0 and 1 on a switch",
                   lo=0.0, hi=10.0, unit="s"),
         ParamSpec("rt_priority", 0, "SCHED_FIFO priority of the executor thread (0: normal "
@@ -84,7 +85,8 @@ class ControllerNode(ValidatedNode):
         gp = self.get_parameter
         self.design = design or GimcDesign.build()
         self.stepper = GimcStepper(self.design, gp("threshold").value, mode=gp("mode").value,
-                                   rule=gp("rule").value, ramp_s=gp("ramp_s").value)
+                                   rule=gp("rule").value, ramp_s=gp("ramp_s").value,
+                                   q_reset=gp("q_reset").value)
         self.reference_m = gp("reference_m").value
         self.add_post_set_parameters_callback(self._post_set)
 
@@ -149,6 +151,8 @@ class ControllerNode(ValidatedNode):
                 self.reference_m = v
             elif n == "rule":
                 st.set_rule(v)
+            elif n == "q_reset":
+                st.q_reset = bool(v)
             elif n == "ramp_s":
                 st.ramp_s = v
             else:
@@ -282,6 +286,13 @@ class ControllerNode(ValidatedNode):
             "lost_peer": self.lost, "lost_peer_events": self.lost_events,
         }
 
+    def probes(self) -> dict:
+        """The whole run's probes, for ``--stats-out`` (gimc bench)."""
+        return {"step_ns": self.probe_step.tolist() if self.probe_step else [],
+                "rx_latency_ns": self.probe_rx.tolist() if self.probe_rx else [],
+                "answered": self.received, "missed_samples": self.missed,
+                "bad_measurements": self.stepper.bad_measurements}
+
     def _publish_diagnostics(self) -> None:
         d = self.stats()
         s = DiagnosticStatus()
@@ -315,21 +326,7 @@ def main(argv=None) -> int:
         print(f"controller_node: {e}", flush=True)
         rclpy.shutdown()
         return 2
-    tune_thread_for_latency(node.get_parameter("rt_priority").value, node.get_logger())
-    ex = make_executor(ours.executor)
-    node.get_logger().info(f"executor: {ours.executor}")
-    probes = {}
-
-    def on_stop():
-        if ours.stats_out:
-            probes.update(step_ns=node.probe_step.tolist(), rx_latency_ns=node.probe_rx.tolist(),
-                          answered=node.received,
-                          missed_samples=node.missed, bad_measurements=node.stepper.bad_measurements)
-
-    spin_until_shutdown(node, ex, stop, on_stop=on_stop)
-    if ours.stats_out:
-        write_stats(ours.stats_out, probes)
-    return 0
+    return serve(node, ours, stop, node.get_parameter("rt_priority").value, probes=node.probes)
 
 
 if __name__ == "__main__":

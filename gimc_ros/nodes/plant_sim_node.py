@@ -73,9 +73,8 @@ from gimc_ros.plant import NOMINAL
 from gimc_ros.simulator import MaglevSimulator, SimConfig
 
 from .common import (DIAG_QOS, LATCHED_QOS, LOOP_READER_QOS, SENSOR_QOS, TS_NS, ParamSpec, RunProbe,
-                     write_stats,
-                     ValidatedNode, init_rclpy, make_executor, parse_node_args, percentiles_us,
-                     sleep_until_ns, spin_until_shutdown, stamp_ns, tune_thread_for_latency)
+                     ValidatedNode, init_rclpy, parse_node_args, percentiles_us, serve,
+                     sleep_until_ns, stamp_ns, tune_thread_for_latency)
 
 RING = 4096
 #: the loop sleeps (clock_nanosleep, absolute, GIL released) until ADVANCE_LEAD_NS before a
@@ -487,20 +486,7 @@ def main(argv=None) -> int:
         return 2
     node.request_exit = stop.set
     # the executor thread (commands in) gets the same treatment as the loop thread
-    tune_thread_for_latency(node.rt_priority, node.get_logger())
-    ex = make_executor(ours.executor)
-    node.get_logger().info(f"executor: {ours.executor}")
-    probes = {}
-
-    def on_stop():
-        node.stop()
-        if ours.stats_out:
-            probes.update(node.probes())
-
-    spin_until_shutdown(node, ex, stop, on_stop=on_stop)
-    if ours.stats_out:
-        write_stats(ours.stats_out, probes)
-    return 0
+    return serve(node, ours, stop, node.rt_priority, probes=node.probes, on_stop=node.stop)
 
 
 if __name__ == "__main__":
