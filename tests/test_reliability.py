@@ -78,8 +78,11 @@ def test_lost_controller_plant_reports_drop_reset_and_new_controller_catches(nod
     fall_s = time.monotonic() - t_kill
     ctl.wait(5)
     _forget(nodes, ctl)
+    n_active = len(_active_names(probe))
     nodes.start("controller")
-    time.sleep(3.0)  # the new controller starts and catches the ball from its stop
+    # the new controller is up (its latched active_controller), then catches the ball from its stop
+    _wait(lambda: "K0" in _active_names(probe)[n_active:], 60.0, "the restarted controller")
+    time.sleep(1.5)
     resp = probe.s.call(Trigger, "/plant_sim/reset", Trigger.Request(), timeout=10.0)
     assert resp is not None and resp.success
     t_reset = probe.t_sim
