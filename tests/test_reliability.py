@@ -39,7 +39,7 @@ def test_lost_plant_safe_state_then_reinitialised_on_return(nodes, probe):
     plant = nodes.start("plant", *REALTIME)
     nodes.start("controller")
     probe.wait_sim(1.5, timeout=60, procs=nodes)
-    assert_levitated(probe, 0.5)
+    assert_levitated(probe, 0.5, min_samples=40)
     n_kill = len(_active_names(probe))
     os.killpg(plant.pid, signal.SIGKILL)
     t_kill = time.monotonic()
@@ -70,8 +70,8 @@ def test_lost_controller_plant_reports_drop_reset_and_new_controller_catches(nod
 
     nodes.start("plant", *REALTIME)
     ctl = nodes.start("controller")
-    probe.wait_sim(1.0, timeout=60, procs=nodes)
-    assert_levitated(probe, 0.3)
+    probe.wait_sim(1.5, timeout=60, procs=nodes)
+    assert_levitated(probe, 0.5, min_samples=40)  # after the start-up transient
     os.killpg(ctl.pid, signal.SIGKILL)
     t_kill = time.monotonic()
     _wait(lambda: probe.contacts(), 5.0, "a touch/drop event from the plant")
