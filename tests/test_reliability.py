@@ -59,8 +59,13 @@ def test_lost_plant_safe_state_then_reinitialised_on_return(nodes, probe):
     with probe.lock:
         probe.states.clear()
         probe.events[:] = [e for e in probe.events if e.get("kind") == "start"]
-    probe.wait_sim(1.5, timeout=60, procs=nodes)
-    assert_levitated(probe, 0.3, min_samples=40)  # the probe's best-effort reader may drop some
+    time.sleep(2.5)  # wall clock: the probe's t_sim comes from stamps, which a stall moves on
+    nodes.alive()
+    with probe.lock:
+        g = np.array(probe.states)
+    g = g[len(g) // 4:]  # past the new start-up transient
+    assert len(g) > 40, f"only {len(g)} true_state samples"
+    assert np.max(np.abs(g[:, 1] - X)) < 0.5e-3 and not probe.contacts(), (np.max(np.abs(g[:, 1] - X)), probe.contacts())
     assert "K0" in _active_names(probe)[n_before:]
     print(f"lost plant detected after {detect_s * 1e3:.1f} ms (wall, at the probe)")
 
