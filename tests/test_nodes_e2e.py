@@ -71,7 +71,7 @@ def test_nominal_lockstep_levitates_without_switching(nodes, probe):
     _, p = last_diag(probe, "/plant_sim", "timeouts")
     assert p["timing"] == "lockstep"
     assert p["answered"] >= p["published"] - 2  # every sample answered (the last may be in flight)
-    assert p["timeouts"] <= 2 and p["unmatched"] == 0
+    assert p["timeouts"] <= 2 and p["unmatched"] <= p["timeouts"]  # only an answer after its timeout
 
 
 # ------------------------------------------------------------------------------------ (b)
@@ -148,7 +148,13 @@ PLANT_BAD = [
     ("delay_s", -1e-3, ["-0.001", "[0, 0.01]"]),
     ("noise_std_m", 1.0, ["1.0", "[0, 0.0001]"]),
     ("force_disturbance_N", float("-inf"), ["-inf", "[-5, 5]"]),
+    ("sensor_gain", float("nan"), ["nan", "[0.5, 1.5]"]),
+    ("sensor_gain", 3.0, ["3.0", "[0.5, 1.5]"]),
+    ("sensor_bias_m", 0.01, ["0.01", "[-0.002, 0.002]"]),
+    ("coil_gain", 0.0, ["0.0", "[0.3, 1.5]"]),
+    ("coil_gain", 1e300, ["1e+300", "[0.3, 1.5]"]),
     ("timing", "realtime", ["read-only"]),
+    ("rate_hz", 2000.0, ["read-only"]),
 ]
 CTL_BAD = [
     ("mode", "turbo", ["'turbo'", "'auto', 'k0', 'k'"]),
@@ -160,6 +166,8 @@ CTL_BAD = [
     ("rule", "sometimes", ["'sometimes'", "'memoryless', 'latched', 'hysteresis'"]),
     ("ramp_s", float("inf"), ["inf", "[0, 10]"]),
     ("ramp_s", True, ["True", "[0, 10]"]),
+    ("q_reset", "yes", ["'yes'", "bool", "str"]),
+    ("lost_peer_timeout_s", 0.5, ["read-only"]),
 ]
 
 

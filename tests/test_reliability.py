@@ -45,8 +45,8 @@ def test_lost_plant_safe_state_then_reinitialised_on_return(nodes, probe):
     t_kill = time.monotonic()
     _wait(lambda: "SAFE" in _active_names(probe)[n_kill:], 5.0, "the controller's SAFE state")
     detect_s = time.monotonic() - t_kill
-    # within the watchdog (100 ms) plus DDS delivery to this probe on a loaded 2-core machine
-    assert detect_s < 0.5, detect_s
+    # within the watchdog (250 ms) plus DDS delivery to this probe on a loaded 2-core machine
+    assert detect_s < 1.0, detect_s
     _wait(lambda: last_diag(probe, "/controller", "lost_peer")[1]["lost_peer"] in (True, "True"), 5.0,
           "lost_peer on /diagnostics")
     plant.wait(5)
@@ -98,3 +98,31 @@ def test_lost_controller_plant_reports_drop_reset_and_new_controller_catches(nod
     # timing left the coil at its reset current while the ball sat at X for seconds)
     assert np.std(g[:, 3]) > 1e-3, f"applied current constant after the reset: {np.std(g[:, 3])}"
     print(f"ball on a stop {fall_s * 1e3:.0f} ms after the controller died")
+
+
+def test_bad_measurements_are_held_counted_and_reported(nodes, probe):
+    """NaN, +/-inf and impossible gaps published on `gap` (by this test, no plant): the
+    controller holds its previous command for each, counts them and reports WARN."""
+    from sensor_msgs.msg import Range
+
+    from gimc_ros.nodes.common import SENSOR_QOS
+
+    nodes.start("controller")
+    cmds = []
+    probe.s.subscribe("coil_current", lambda m: cmds.append(m.effort[0]))  # best effort, like the plant
+    pub = probe.s.node.create_publisher(Range, "gap", SENSOR_QOS)
+    _wait(lambda: pub.get_subscription_count() > 0, 30, "the controller's gap subscription")
+    time.sleep(0.5)
+    seq = [X] * 20 + [float("nan"), float("inf"), -float("inf"), -1.0, 1.0] + [X] * 20
+    for k, gap in enumerate(seq):
+        m = Range()
+        m.header.stamp.sec, m.header.stamp.nanosec = 1000, k * 1_000_000
+        m.range = gap
+        pub.publish(m)
+        time.sleep(0.01)
+    _wait(lambda: len(cmds) >= len(seq) - 2, 10, "the controller's answers")
+    d = _wait(lambda: (lambda v: v if v["bad_measurements"] >= 5 else None)(
+        last_diag(probe, "/controller", "bad_measurements")[1]), 10, "bad_measurements on /diagnostics")
+    assert d["bad_measurements"] == 5
+    assert all(np.isfinite(cmds)) and all(0.0 <= c <= 2.0 for c in cmds)
+    nodes.alive()

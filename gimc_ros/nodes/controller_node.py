@@ -67,7 +67,7 @@ def controller_specs(threshold: float) -> list[ParamSpec]:
                   lo=0.0, hi=10.0, unit="s"),
         ParamSpec("rt_priority", 0, "SCHED_FIFO priority of the executor thread (0: normal "
                   "scheduling)", "int", lo=0, hi=99, read_only=True),
-        ParamSpec("lost_peer_timeout_s", 0.1, "no measurement for this long = lost peer: coil off "
+        ParamSpec("lost_peer_timeout_s", 0.25, "no measurement for this long = lost peer: coil off "
                   "(the safe state), ERROR on /diagnostics, states re-initialised when measurements "
                   "return", lo=0.002, hi=1.0, unit="s", read_only=True),
         ParamSpec("diagnostics_period_s", 1.0, "period of /diagnostics", lo=0.1, hi=60.0, unit="s",
