@@ -271,8 +271,10 @@ def test_diagnostics_timers_and_parameter_services_under_executor(nodes, probe, 
     assert ok, reason
     assert probe.s.get_params("/controller", ["reference_m"])["reference_m"] == 0.0005
     end = time.monotonic() + 15
-    while min(len(probe.diag.get(n, [])) for n in ("/plant_sim", "/controller")) < 3:
-        assert time.monotonic() < end, f"diagnostics: { {k: len(v) for k, v in probe.diag.items()} }"
+    # a full diagnostics period with the loop running (not one that straddles the start)
+    while (min(len(probe.diag.get(n, [])) for n in ("/plant_sim", "/controller")) < 3
+           or probe.diag["/controller"][-2][1].get("received", 0) < 500):
+        assert time.monotonic() < end + 15, f"diagnostics: { {k: len(v) for k, v in probe.diag.items()} }"
         time.sleep(0.05)
     _, c = probe.diag["/controller"][-1]
     for k in ("rate_hz", "latency_p50_us", "latency_p99_us", "missed_samples", "bad_measurements",
