@@ -498,7 +498,7 @@ def _cmd_demo(args) -> int:
                 while n_switch < len(live.switch_log):
                     ts, name = live.switch_log[n_switch]
                     n_switch += 1
-                    if not ts >= 0:  # the latched initial state
+                    if not ts >= 0 or n_switch == 1 and name == "K0":  # the latched initial state
                         continue
                     print(f"  t={ts:7.3f} s  SWITCH -> active controller {name}")
                 if time.monotonic() - last_print > 0.1:
