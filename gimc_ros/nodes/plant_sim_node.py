@@ -76,14 +76,14 @@ from .common import (DIAG_QOS, LATCHED_QOS, LOOP_READER_QOS, SENSOR_QOS, TS_NS, 
                      ValidatedNode, init_rclpy, parse_node_args, percentiles_us, serve,
                      sleep_until_ns, stamp_ns, tune_thread_for_latency)
 
-RING = 4096
+RING = 4096  # samples of history kept for answered-flags and latency statistics
 #: the loop sleeps (clock_nanosleep, absolute, GIL released) until ADVANCE_LEAD_NS before a
 #: deadline, integrates the sample, and spins the few microseconds left to publish on the
 #: deadline: the kernel's wake-up latency and the ~20 us integration leave the latency path.
 #: Half the simulator's 0.1 ms step, so the timing model stays exact (see _run).
 ADVANCE_LEAD_NS = 50_000
 #: a tick this late means the simulator's own process stalled: see _run
-STALL_NS = 5_000_000  # samples of history kept for answered-flags and latency statistics
+STALL_NS = 5_000_000
 RUNTIME = ("mass_kg", "delay_s", "noise_std_m", "force_disturbance_N", "sensor_gain", "sensor_bias_m",
            "coil_gain")
 
