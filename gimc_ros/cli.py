@@ -88,7 +88,7 @@ def scenario_table(mets: dict) -> str:
     for c, m in mets.items():
         lines.append(f"   {c:14s} {str(m['levitated']):>9s} {str(m['oscillating']):>7s} {_fmt(m['overshoot_pct']):>10s} "
                      f"{_fmt(m['rise_time_s']):>7s} {_fmt(m['settling_time_s']):>8s} {m['iae']:9.3e} "
-                     f"{m['max_abs_deviation_m'] * 1e3:11.3f} {m['peak_abs_r']:9.2e}  {m['switch_times_s'][:4]}")
+                     f"{m['max_abs_deviation_m'] * 1e3:11.3f} {m['peak_abs_r']:9.2e}  {[round(t, 4) for t in m['switch_times_s'][:4]]}")
     return "\n".join(lines)
 
 
@@ -106,7 +106,7 @@ def cmd_latency(args) -> int:
     for r in rows:
         print(f"{r['latency_s'] * 1e3:5.1f}ms {r['K0_overshoot_pct']:13.2f} {_fmt(r['K0_settling_time_s']):>11s} "
               f"{r['K0_iae']:.3e}  {str(r['stability_levitated']):>20s} {r['stability_max_abs_deviation_m'] * 1e3:12.3f}"
-              f"  {r['stability_switch_times_s'][:1]}")
+              f"  {[round(t, 4) for t in r['stability_switch_times_s'][:1]]}")
     print(f"latency budget: {budget * 1e3:.2f} ms")
     return 0
 

@@ -577,7 +577,7 @@ def _demo_metrics(live: _Live, thr: float, t_step: float, t_fault, args) -> dict
         sc = Scenario("demo", "demo", t_step + args.duration, t_step,
                       [(t_fault, "delay_s", 0.0015)] if t_fault is not None else [], t_step)
         ctl = GimcDesign.build()
-        tr = simulate(ctl, "GIMC_detector", sc, thr, latency_s=round(lat, 4), rule="latched", ramp_s=0.1)
+        tr = simulate(ctl, "GIMC_detector", sc, thr, latency_s=round(lat, 4))
         m["_traces"]["offline"] = np.column_stack([tr.t_s, tr.gap_m])
         m["offline_latency_s"] = round(lat, 4)
         sw = np.flatnonzero(np.diff(tr.switch.astype(int)) == 1)

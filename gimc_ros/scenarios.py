@@ -82,7 +82,7 @@ def simulate(design: GimcDesign, controller: str, scenario: Scenario, threshold:
              step_m: float = STEP_M, step_back_s: float | None = None, **switch_kw) -> Trace:
     """Closed loop: sample, step the controller, queue the command ``latency_s`` later (the
     timing model of the ROS service), integrate one sample. ``switch_kw`` go to
-    :class:`GimcStepper` (rule, ramp_s, q_reset, ...)."""
+    :class:`GimcStepper` (rule, ramp_s, switch_init, ...)."""
     sim = MaglevSimulator(SimConfig(params=design.params, noise_std_m=noise_std_m, seed=seed))
     ctl = make_controller(controller, design, threshold, **switch_kw)
     n = int(round(scenario.duration_s / TS_S))

@@ -10,8 +10,9 @@ Signals per sample k (deviations from the operating point X, I):
     u_a = clip(I + u, i_min, i_max) - I          the current the coil driver can give
     x_k^+ = A_k x_k + B_k e - L_k g q            x_o^+ = (A + L C) x_o + B u_a - L y   (unsaturated)
     x_q^+ = A_q x_q + B_q f                      x_h^+ = A_h x_h + B_h f
-Q's states always run; only its output is gated (and, by default, they are zeroed at each
-switch-on). The observer is driven by the applied (clipped) current, so saturation itself
+Q's states always run; only its output is gated. At each switch-on the states are
+re-initialised per ``switch_init`` (default 'k_reset': K0's, the observer's and Q's states are
+zeroed, so that from the switch on the loop is K started from zero state; H keeps its state). The observer is driven by the applied (clipped) current, so saturation itself
 produces no residual.
 
 Saturation: the K0 block is realised in observer form driven by the applied current,
@@ -39,6 +40,10 @@ from .factorization import DSS
 from .detector import Switch
 
 MODES = ("auto", "k0", "k")
+#: what a switch-on does to the states: 'running' (nothing: Q has run all along, the paper's
+#: structure), 'q_reset' (zero Q's states: q starts from D_Q f), 'k_reset' (zero K0's, the
+#: observer's and Q's states: with g = 1 the y -> u map is K, so the loop is K from zero state)
+SWITCH_INITS = ("running", "q_reset", "k_reset")
 
 
 class StepResult:
@@ -62,11 +67,16 @@ class GimcStepper:
     GIMC of Fig. 1, whose y -> u map is K).
 
     Switching (defaults measured by ``gimc study switching``): ``rule`` of :mod:`detector`;
-    ``ramp_s``, the time over which q's gain moves between 0 and 1; ``q_reset``, zero Q's states
-    at each switch-on so that q starts from D_Q f rather than from states that ran while K0
-    had the loop; ``arm_after_s``, the detector ignores |r| for this long after start or
+    ``ramp_s``, the time over which q's gain moves between 0 and 1; ``switch_init``, what a
+    switch-on does to the states (:data:`SWITCH_INITS`). By the time |r| crosses J_th, K0 has
+    had the faulty loop for tens of milliseconds and the states of the K0 block, the observer
+    and Q hold that history; the same realisation with g = 1 equals K only in its transfer
+    function, and from those states its first milliseconds kick the ball (measured: with a
+    light mass and 2.5-3 ms delay, a touch within 10 ms of the switch, while K started fresh at
+    the same instant recovers). 'k_reset' zeroes them: K from zero state, bumpless in the
+    sense that matters here (`gimc study sweep`, `gimc study switching`); ``arm_after_s``, the detector ignores |r| for this long after start or
     reset (measured: start-up transients of the live service otherwise latch the switch
-    before any fault).  The paper's hard switch is ``rule='memoryless', ramp_s=0, q_reset=False``.
+    before any fault).  The paper's hard switch is ``rule='memoryless', ramp_s=0, switch_init='running'``.
 
     ``step(gap_m, reference_m)``: ``gap_m`` is the measured absolute gap (m); ``reference_m`` the
     set-point as an offset from the operating gap X (m, positive = lower). Returns a
@@ -79,7 +89,7 @@ class GimcStepper:
 
     def __init__(self, design: GimcDesign, threshold: float, mode: str = "auto",
                  rule: str = "latched", off_ratio: float = 0.5, dwell_s: float = 0.5,
-                 ramp_s: float = 0.1, q_reset: bool = True, arm_after_s: float = 0.5):
+                 ramp_s: float = 0.0, switch_init: str = "k_reset", arm_after_s: float = 0.5):
         self.design = d = design
         if mode not in MODES:
             raise ValueError(f"mode {mode!r} is not one of {MODES}")
@@ -88,8 +98,7 @@ class GimcStepper:
         p = d.params
         self.dt = d.dt
         self.ramp_s = ramp_s
-        #: zero Q's states at each switch-on, so q starts from 0 (instead of Q always running)
-        self.q_reset = bool(q_reset)
+        self.switch_init = switch_init
         #: the detector is armed only this long after start or reset: the model observer and H
         #: start from the operating point, and start-up transients are not faults
         self._arm_k = int(round(arm_after_s / self.dt))
@@ -146,6 +155,7 @@ class GimcStepper:
         self._v = [np.zeros(n + 3), np.zeros(n + 3)]
         self._x_next = [self._v[1][:n], self._v[0][:n]]  # views: x^+ of buffer i goes to the other
         self._sq = sq
+        self._skoq = slice(0, nk + no + nq)  # K0 block, observer and Q: zeroed by 'k_reset'
         self._qd = float(Q.D[0, 0])
         self._out = np.zeros(4)
         self._cur = 0
@@ -165,6 +175,17 @@ class GimcStepper:
         self.k = 0
         self.result.current_A = self.current_op_A
         self.result.switch_on = False
+
+    @property
+    def switch_init(self) -> str:
+        """What a switch-on does to the states, one of :data:`SWITCH_INITS`."""
+        return SWITCH_INITS[self._init]
+
+    @switch_init.setter
+    def switch_init(self, value: str) -> None:
+        if value not in SWITCH_INITS:
+            raise ValueError(f"switch_init {value!r} is not one of {SWITCH_INITS}")
+        self._init = SWITCH_INITS.index(value)
 
     @property
     def ramp_s(self) -> float:
@@ -238,9 +259,15 @@ class GimcStepper:
             on = self.switch.update(abs_r, t) if self.k >= self._arm_k else False
         else:
             on = mode == "k"
-        if on and self.q_reset and not self.result.switch_on:
-            v[self._sq] = 0.0  # once per switch-on, not per sample
-            q = self._qd * f
+        if on and not self.result.switch_on and self._init:  # once per switch-on
+            if self._init == 2:  # k_reset: K from zero state (H keeps its state)
+                v[self._skoq] = 0.0
+                np.dot(self._Cout, v, out=out)
+                f = float(out[0])
+                q = float(out[2])
+            else:  # q_reset: q starts from D_Q f
+                v[self._sq] = 0.0
+                q = self._qd * f
         g = self.q_gain
         if on:
             g = g + self._ramp_rate if g + self._ramp_rate < 1.0 else 1.0

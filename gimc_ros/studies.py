@@ -21,14 +21,16 @@ SETTLE_BAND_M = 20e-6  #: settling band after a fault: 2 % of the 1 mm step
 
 #: switching strategies compared by :func:`switching_study` (keyword arguments of GimcStepper)
 STRATEGIES = {
-    "paper: memoryless, hard": dict(rule="memoryless", ramp_s=0.0, q_reset=False),
-    "latched, hard": dict(rule="latched", ramp_s=0.0, q_reset=False),
-    "hysteresis+dwell, hard": dict(rule="hysteresis", ramp_s=0.0, q_reset=False),
-    "latched, Q running, ramp 0.1 s": dict(rule="latched", ramp_s=0.1, q_reset=False),
-    "latched, Q reset, ramp 0.1 s (default)": dict(rule="latched", ramp_s=0.1, q_reset=True),
-    "backoff, Q reset, ramp 0.1 s": dict(rule="backoff", ramp_s=0.1, q_reset=True),
+    "paper: memoryless, hard": dict(rule="memoryless", ramp_s=0.0, switch_init="running"),
+    "latched, hard": dict(rule="latched", ramp_s=0.0, switch_init="running"),
+    "hysteresis+dwell, hard": dict(rule="hysteresis", ramp_s=0.0, switch_init="running"),
+    "latched, Q running, ramp 0.1 s": dict(rule="latched", ramp_s=0.1, switch_init="running"),
+    "latched, Q reset, ramp 0.1 s": dict(rule="latched", ramp_s=0.1, switch_init="q_reset"),
+    "latched, K reset, ramp 0.1 s": dict(rule="latched", ramp_s=0.1, switch_init="k_reset"),
+    "latched, K reset, hard (default)": dict(rule="latched", ramp_s=0.0, switch_init="k_reset"),
+    "backoff, K reset, hard": dict(rule="backoff", ramp_s=0.0, switch_init="k_reset"),
 }
-DEFAULT_STRATEGY = "latched, Q reset, ramp 0.1 s (default)"
+DEFAULT_STRATEGY = "latched, K reset, hard (default)"
 HARD_STRATEGY = "paper: memoryless, hard"
 
 

@@ -75,6 +75,43 @@ def test_step_itself_is_K_or_K0_in_the_time_domain(design, mode, which):
     assert err <= 1e-9 * umax
 
 
+@pytest.mark.parametrize("switch_init,equals_fresh_k", [("k_reset", True), ("q_reset", False), ("running", False)])
+def test_k_reset_switch_on_is_k_from_zero_state(design, switch_init, equals_fresh_k):
+    """After 600 samples of K0 on an arbitrary y sequence, the switch goes on (hard). With
+    'k_reset' the step's u from that sample on equals K started from zero state at that sample,
+    sample by sample; the other inits carry K0's history into the first samples."""
+    st = GimcStepper(design, 1.0, mode="k0", ramp_s=0.0, switch_init=switch_init)
+    K = design.k
+    X, I = design.params.gap_op_m, design.params.current_op_A
+    y = 5e-6 * np.random.default_rng(5).standard_normal(1200)
+    for yk in y[:600]:  # past arm_after_s
+        st.step(X + yk, 0.0)
+    st.mode = "auto"
+    st.switch.threshold = 1e-12  # latched: on at the next sample (the detector is armed by now)
+    x = np.zeros(K.order)
+    err = umax = 0.0
+    for yk in y[600:]:
+        e = -yk
+        u_ref = float((K.C @ x)[0] + K.D[0, 0] * e)
+        x = K.A @ x + K.B[:, 0] * e
+        res = st.step(X + yk, 0.0)
+        assert res.switch_on
+        u = res.current_A - I
+        err, umax = max(err, abs(u - u_ref)), max(umax, abs(u_ref))
+    assert st.saturated == 0 and umax > 1e-3
+    assert (err <= 1e-9 * umax) == equals_fresh_k, (switch_init, err, umax)
+
+
+def test_switch_init_is_validated(design):
+    st = GimcStepper(design, 1.0)
+    assert st.switch_init == "k_reset"
+    st.switch_init = "running"
+    assert st.switch_init == "running"
+    with pytest.raises(ValueError, match="switch_init 'fresh'"):
+        st.switch_init = "fresh"
+    assert st.switch_init == "running"
+
+
 @pytest.mark.parametrize("mode", ["k0", "k", "auto"])
 def test_residual_is_zero_on_the_linear_nominal_zoh_plant(design, mode):
     G = design.plant

@@ -44,13 +44,18 @@ def test_stability_k0_oscillates_k_unaffected_gimc_switches_and_recovers(results
     assert len(g["switch_times_s"]) == 1 and 0.5 < g["switch_times_s"][0] < 1.5
 
 
-def test_hard_switch_is_dangerous_ramp_is_not():
-    """Switch-on with q applied at once throws the ball into the magnet in the perturbed run."""
+def test_hard_switch_from_running_states_is_dangerous_k_reset_and_ramp_are_not():
+    """Switch-on with q applied at once, from the states that ran while K0 had the faulty loop,
+    throws the ball into the magnet in the perturbed run; the same hard switch with the states
+    re-initialised (the default, K from zero state) does not, nor does a ramp with Q reset."""
     d, thr, s = GimcDesign.build(), load_threshold(), SCENARIOS["perturbed_step"]
-    hard = metrics(simulate(d, "GIMC_detector", s, thr, ramp_s=0.0), s)
-    soft = metrics(simulate(d, "GIMC_detector", s, thr, ramp_s=0.1), s)
+    hard = metrics(simulate(d, "GIMC_detector", s, thr, ramp_s=0.0, switch_init="running"), s)
+    default = metrics(simulate(d, "GIMC_detector", s, thr), s)
+    soft = metrics(simulate(d, "GIMC_detector", s, thr, ramp_s=0.1, switch_init="q_reset"), s)
     assert any(kind == "touch" for _, kind in hard["contact_events"])
-    assert soft["contact_events"] == [] and soft["current_max_A"] < hard["current_max_A"]
+    for m in (default, soft):
+        assert m["contact_events"] == [] and m["current_max_A"] < hard["current_max_A"]
+        assert m["levitated"] and not m["oscillating"]
 
 
 def test_memoryless_rule_chatters_on_the_delay_fault():

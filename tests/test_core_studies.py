@@ -56,7 +56,8 @@ def test_fault_table(design):
 
 
 def test_sweep_subset(design):
-    res = sweep_study(design, load_threshold(), delays_s=(0.0, 1.5e-3, 3e-3), masses_kg=(0.25, 0.357))
+    # (0.15 kg, 3 ms) is a cell the switch-on transient used to lose (states not re-initialised)
+    res = sweep_study(design, load_threshold(), delays_s=(0.0, 1.5e-3, 3e-3), masses_kg=(0.15, 0.357))
     s = {c: np.array(v) for c, v in res["survives"].items()}
     assert s["K"].all() and s["GIMC_detector"].all()
     assert not s["K0"][:, 1:].any() and s["K0"][:, 0].all()

@@ -127,8 +127,7 @@ def test_mass_fault_keeps_ball_levitated(nodes, probe):
     from gimc_ros.scenarios import Scenario, simulate
 
     sc = Scenario("mass", "mass fault", t_f + 3.0, None, [(t_f, "mass_kg", 0.197)], t_f)
-    tr = simulate(GimcDesign.build(), "GIMC_detector", sc, load_threshold(), latency_s=0.0002,
-                  rule="latched", ramp_s=0.1)
+    tr = simulate(GimcDesign.build(), "GIMC_detector", sc, load_threshold(), latency_s=0.0002)
     dev_offline = np.max(np.abs(tr.gap_m - X))
     dev = np.max(np.abs(probe.gaps()[:, 1] - X))
     assert dev == pytest.approx(dev_offline, rel=0.2), (dev, dev_offline)
@@ -166,25 +165,83 @@ CTL_BAD = [
     ("rule", "sometimes", ["'sometimes'", "'memoryless', 'latched', 'hysteresis'"]),
     ("ramp_s", float("inf"), ["inf", "[0, 10]"]),
     ("ramp_s", True, ["True", "[0, 10]"]),
-    ("q_reset", "yes", ["'yes'", "bool", "str"]),
+    ("switch_init", "maybe", ["'maybe'", "'running', 'q_reset', 'k_reset'"]),
     ("lost_peer_timeout_s", 0.5, ["read-only"]),
 ]
 
 
+def bad_values(spec):
+    """The matrix of issue 5 for one parameter: negative, zero (where invalid), NaN, +-inf,
+    wrong types, below / above the range and absurdly large, as (class, value) pairs."""
+    wrong = [("wrong type str", "abc"), ("wrong type bool", True), ("wrong type array", [1.0, 2.0])]
+    if spec.kind == "float":
+        lo, hi = spec.lo, spec.hi
+        span = hi - lo
+        out = [("nan", float("nan")), ("+inf", float("inf")), ("-inf", float("-inf")),
+               ("below range", lo - span), ("above range", hi + span),
+               ("absurdly large", 1e300), ("absurdly negative", -1e300), ("wrong type int", 1)]
+        if lo >= 0:
+            out.append(("negative", -hi))
+        if lo > 0 or (lo == 0 and spec.lo_open):
+            out.append(("zero", 0.0))
+        return out + wrong
+    if spec.kind == "int":
+        out = [("below range", int(spec.lo) - 1), ("above range", int(spec.hi) + 1),
+               ("absurdly large", 2 ** 62), ("wrong type float", 1.5), ("nan", float("nan"))]
+        if spec.lo >= 0:
+            out.append(("negative", -5))
+        return out + wrong
+    if spec.kind == "str":
+        return [("not a choice", "bogus"), ("empty", ""), ("wrong type int", 3), ("wrong type float", 1.5),
+                ("nan", float("nan")), ("wrong type bool", True), ("wrong type array", ["auto"])]
+    assert spec.kind == "bool", spec
+    return [("wrong type str", "yes"), ("wrong type int", 1), ("wrong type float", 0.0), ("nan", float("nan"))]
+
+
 def test_invalid_parameters_refused_with_reason_and_old_value_kept(nodes, probe):
+    """Every parameter of both nodes against the whole matrix of bad values, through the real
+    SetParameters service; each refusal names the value and the allowed range, and a get
+    afterwards shows the old value. Read-only ones are refused as read-only."""
+    from gimc_ros.nodes.controller_node import controller_specs
+    from gimc_ros.nodes.plant_sim_node import plant_specs
+
     start_pair(nodes)
     probe.wait_sim(0.2, timeout=60, procs=nodes)
-    for node, cases in (("/plant_sim", PLANT_BAD), ("/controller", CTL_BAD)):
-        names = sorted({c[0] for c in cases})
+    tried = {}
+    for node, specs, spot in (("/plant_sim", plant_specs(), PLANT_BAD),
+                              ("/controller", controller_specs(load_threshold()), CTL_BAD)):
+        names = [sp.name for sp in specs]
         before = probe.s.get_params(node, names)
-        for name, value, must in cases:
+        for sp in specs:
+            if sp.read_only:
+                cases = [("read-only", sp.default)]
+            else:
+                cases = bad_values(sp)
+            for cls, value in cases:
+                ok, reason = probe.s.set_param(node, sp.name, value)
+                what = f"{node} {sp.name} = {value!r} ({cls})"
+                assert not ok, f"{what} was accepted"
+                assert sp.name in reason, f"{what}: name not in {reason!r}"
+                if sp.read_only:
+                    assert "read-only" in reason, f"{what}: {reason!r}"
+                    continue
+                assert repr(value) in reason, f"{what}: value not named in {reason!r}"
+                assert sp.allowed() in reason, f"{what}: range {sp.allowed()!r} not in {reason!r}"
+                if cls.startswith("wrong type"):
+                    assert f"got type {type(value).__name__}" in reason, f"{what}: {reason!r}"
+            tried[(node, sp.name)] = len(cases)
+            assert probe.s.get_params(node, [sp.name]) == {sp.name: before[sp.name]}, \
+                f"{node} {sp.name} changed after refusals"
+        # the hand-written spot checks pin the exact wording of a few reasons
+        for name, value, must in spot:
             ok, reason = probe.s.set_param(node, name, value)
             assert not ok, f"{node} {name} = {value!r} was accepted"
-            assert name in reason, reason
             for m in must:
                 assert m in reason, f"{node} {name}={value!r}: {m!r} not in reason {reason!r}"
-        after = probe.s.get_params(node, names)
-        assert after == before, f"{node}: refused values changed parameters: {before} -> {after}"
+        assert probe.s.get_params(node, names) == before, f"{node}: refused values changed parameters"
+    runtime = sum(n for (node, name), n in tried.items() if n > 1)
+    print(f"parameter matrix: {len(tried)} parameters, {sum(tried.values())} refused values "
+          f"({runtime} on runtime parameters)")
     # the same path accepts a valid value, and the nodes are still running
     ok, reason = probe.s.set_param("/controller", "mode", "k0")
     assert ok, reason

@@ -18,9 +18,10 @@ QoS used by the project (also in each node's docstring):
 from __future__ import annotations
 
 import argparse
+import array
 import ctypes
-import gc
 import ctypes.util
+import gc
 import math
 import os
 import signal
@@ -168,6 +169,8 @@ class ParamSpec:
 
     def check(self, value) -> str | None:
         """None if ``value`` (a Python value) is acceptable, else the reason for refusal."""
+        if isinstance(value, array.array):  # rclpy's double/integer arrays: show them as lists
+            value = value.tolist()
         bad = f"{self.name} = {value!r} refused: must be {self.allowed()}"
         if self.kind == "float":
             if isinstance(value, bool) or not isinstance(value, float):

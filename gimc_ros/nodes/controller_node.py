@@ -42,7 +42,7 @@ from std_srvs.srv import Trigger
 
 from gimc_ros.design import GimcDesign, load_threshold
 from gimc_ros.detector import SWITCH_RULES
-from gimc_ros.stepper import MODES, GimcStepper
+from gimc_ros.stepper import MODES, SWITCH_INITS, GimcStepper
 
 from .common import (DIAG_QOS, LATCHED_QOS, LOOP_READER_QOS, SENSOR_QOS, TS_NS, ParamSpec,
                      RunProbe, ValidatedNode, init_rclpy, parse_node_args, percentiles_us, serve)
@@ -61,9 +61,10 @@ def controller_specs(threshold: float) -> list[ParamSpec]:
                   "gap): 0.001 commands the 1 mm step", lo=-2e-3, hi=3e-3, unit="m"),
         ParamSpec("rule", "latched", "switch rule: memoryless (paper), latched, hysteresis, backoff; changing "
                   "it re-arms the switch", "str", choices=SWITCH_RULES),
-        ParamSpec("q_reset", True, "zero Q's states at each switch-on (true) or keep them running "
-                  "while K0 has the loop (false, the paper's structure)", "bool"),
-        ParamSpec("ramp_s", 0.1, "time over which q's gain moves between 0 and 1 on a switch",
+        ParamSpec("switch_init", "k_reset", "what a switch-on does to the states: 'k_reset' (zero "
+                  "K0's, the observer's and Q's states: K from zero state), 'q_reset' (zero Q's), "
+                  "'running' (nothing, the paper's structure)", "str", choices=SWITCH_INITS),
+        ParamSpec("ramp_s", 0.0, "time over which q's gain moves between 0 and 1 on a switch",
                   lo=0.0, hi=10.0, unit="s"),
         ParamSpec("rt_priority", 0, "SCHED_FIFO priority of the executor thread (0: normal "
                   "scheduling)", "int", lo=0, hi=99, read_only=True),
@@ -86,7 +87,7 @@ class ControllerNode(ValidatedNode):
         self.design = design or GimcDesign.build()
         self.stepper = GimcStepper(self.design, gp("threshold").value, mode=gp("mode").value,
                                    rule=gp("rule").value, ramp_s=gp("ramp_s").value,
-                                   q_reset=gp("q_reset").value)
+                                   switch_init=gp("switch_init").value)
         self.reference_m = gp("reference_m").value
         self.add_post_set_parameters_callback(self._post_set)
 
@@ -151,8 +152,8 @@ class ControllerNode(ValidatedNode):
                 self.reference_m = v
             elif n == "rule":
                 st.set_rule(v)
-            elif n == "q_reset":
-                st.q_reset = bool(v)
+            elif n == "switch_init":
+                st.switch_init = v
             elif n == "ramp_s":
                 st.ramp_s = v
             else:
