@@ -624,9 +624,20 @@ def _demo_plots(tr: dict, m: dict, out: Path) -> None:
     plt.close(fig)
 
 
+def _cmd_record(args) -> int:
+    _apply_env(args.domain)
+    from gimc_ros.nodes import recorder_node
+
+    argv = ["recorder_node", "--out", args.out]
+    for flag, v in (("--topics", args.topics), ("--duration", args.duration), ("--stats-out", args.stats_out)):
+        if v is not None:
+            argv += [flag, str(v)]
+    return recorder_node.main(argv)
+
+
 # ============================================================================================
 def add_subcommands(subparsers) -> None:
-    """Register demo, param, echo and monitor on an argparse ``subparsers`` object."""
+    """Register demo, param, echo, record and monitor on an argparse ``subparsers`` object."""
 
     def common(p):
         p.add_argument("--domain", type=int, default=None,
@@ -659,6 +670,15 @@ def add_subcommands(subparsers) -> None:
     p.add_argument("--every", type=int, default=1, help="print every N-th message")
     p.add_argument("--timeout", type=float, default=0.0, help="give up after S seconds (0: never)")
     p.set_defaults(func=_cmd_echo)
+
+    p = subparsers.add_parser("record", help="record every message of the service's topics to a rosbag2 "
+                              "bag (MCAP), as recorder_node does")
+    common(p)
+    p.add_argument("--out", required=True, help="bag directory to create (must not exist)")
+    p.add_argument("--topics", default=None, help="comma-separated topics (default: all)")
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    p.add_argument("--stats-out", default=None, metavar="PATH", help="per-topic counts as JSON at exit")
+    p.set_defaults(func=_cmd_record)
 
     p = subparsers.add_parser("monitor", help="live text view of gap, current, |r| vs J_th, mode")
     common(p)

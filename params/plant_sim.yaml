@@ -12,6 +12,7 @@ plant_sim:
     seed: 0                     # sensor-noise generator seed
     true_state_every: 1         # publish true_state every N samples (1 = 1 kHz)
     wait_for_controller: true   # hold sample 0 until a controller is matched on gap/coil_current
+    wait_for_subscribers: 1     # [1, 100]  gap subscribers to wait for (2: controller + recorder)
     rt_priority: 0              # SCHED_FIFO priority of the 1 kHz loop thread (0 = normal scheduling)
     # --- runtime (ros2 param set / gimc param set; applied at the next sample boundary, logged) --
     lockstep_latency_s: 0.0002  # [0, 0.01] s  lockstep: simulated controller + transport latency

@@ -67,11 +67,12 @@ class NodeProcs:
         self.logdir = logdir
         self.procs: list[tuple[str, subprocess.Popen, Path]] = []
 
-    def start(self, which: str, *ros_args: str, executor: str = "events") -> subprocess.Popen:
+    def start(self, which: str, *ros_args: str, executor: str = "events", node_args=()) -> subprocess.Popen:
         module = {"plant": "gimc_ros.nodes.plant_sim_node",
-                  "controller": "gimc_ros.nodes.controller_node"}[which]
+                  "controller": "gimc_ros.nodes.controller_node",
+                  "recorder": "gimc_ros.nodes.recorder_node"}[which]
         log = self.logdir / f"{which}.log"
-        cmd = [sys.executable, "-m", module, "--executor", executor]
+        cmd = [sys.executable, "-m", module, "--executor", executor, *node_args]
         if ros_args:
             cmd += ["--ros-args", *ros_args]
         p = subprocess.Popen(cmd, env=node_env(self.domain), cwd=ROOT, stdout=open(log, "w"),

@@ -24,7 +24,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PKG = "gimc_ros"
-NODES = ("plant_sim_node", "controller_node")
+NODES = ("plant_sim_node", "controller_node", "recorder_node")
 PY = f"python{sys.version_info.major}.{sys.version_info.minor}"
 
 

@@ -93,6 +93,7 @@ class ControllerNode(ValidatedNode):
 
         # statistics (hot path writes, timer reads: same executor thread, no lock needed)
         self.received = 0
+        self.published = 0  # measurements answered (the four topics, one message each)
         self.missed = 0
         self.out_of_order = 0
         self.switches = 0
@@ -137,7 +138,8 @@ class ControllerNode(ValidatedNode):
         self._publish_active(force=True)
         self.get_logger().info(
             f"controller: threshold={self.stepper.threshold:.3e} m, mode={self.stepper.mode}, "
-            f"rule={self.stepper.switch.rule}, ramp_s={self.stepper.ramp_s}")
+            f"rule={self.stepper.switch.rule}, ramp_s={self.stepper.ramp_s}, "
+            f"switch_init={self.stepper.switch_init}")
 
     # ---------------------------------------------------------------- parameters
     def _post_set(self, params) -> None:
@@ -231,6 +233,7 @@ class ControllerNode(ValidatedNode):
         on = res.switch_on
         self._sw.data = on
         self.pub_sw.publish(self._sw)
+        self.published += 1  # coil_current, residual, residual_f, switch_state: one of each
         if on != self._switch_on:
             self._switch_on = on
             self.switches += 1
@@ -273,6 +276,7 @@ class ControllerNode(ValidatedNode):
         return {
             "rate_hz": n_new / dt if dt > 0 else 0.0,
             "received": self.received,
+            "published": self.published,
             "missed_samples": self.missed,
             "out_of_order": self.out_of_order,
             "bad_measurements": st.bad_measurements,
@@ -292,6 +296,7 @@ class ControllerNode(ValidatedNode):
         return {"step_ns": self.probe_step.tolist() if self.probe_step else [],
                 "rx_latency_ns": self.probe_rx.tolist() if self.probe_rx else [],
                 "answered": self.received, "missed_samples": self.missed,
+                "published": self.published, "safe_commands": self.lost_events,
                 "bad_measurements": self.stepper.bad_measurements}
 
     def _publish_diagnostics(self) -> None:

@@ -46,15 +46,16 @@ stamp (or ``lockstep_timeout_s``; timeouts are counted), queues it with the fixe
 round trip allows. Stamps are then the *scheduled* instants t0 + k Ts (not wall time), so the
 controller's stamp-gap detection still works; its latency figure is meaningless in lockstep.
 
-Both modes wait, before sample 0, until a subscriber of ``gap`` and a publisher of
-``coil_current`` are matched (``wait_for_controller``), so the ball does not fall meanwhile.
+Both modes wait, before sample 0, until ``wait_for_subscribers`` subscribers of ``gap`` (default
+1) and a publisher of ``coil_current`` are matched (``wait_for_controller``), so the ball does not
+fall meanwhile (and a recorder started first has sample 0).
 
 Parameters (runtime unless marked read-only; every change is validated and refused with a reason
 naming the value and the allowed range): ``mass_kg`` [0.05, 2], ``delay_s`` [0, 0.01],
 ``noise_std_m`` [0, 1e-4], ``force_disturbance_N`` [-5, 5], ``sensor_gain`` [0.5, 1.5],
 ``sensor_bias_m`` [-2e-3, 2e-3], ``coil_gain`` [0.3, 1.5], ``lockstep_latency_s`` [0, 0.01];
 read-only: ``timing``, ``lockstep_timeout_s``, ``seed``, ``true_state_every``,
-``wait_for_controller``. Service ``~/reset`` (std_srvs/Trigger): ball back at X, at rest.
+``wait_for_controller``, ``wait_for_subscribers``. Service ``~/reset`` (std_srvs/Trigger): ball back at X, at rest.
 """
 from __future__ import annotations
 
@@ -104,8 +105,11 @@ def plant_specs() -> list[ParamSpec]:
         ParamSpec("seed", 0, "sensor-noise generator seed", "int", lo=0, hi=2**31 - 1, read_only=True),
         ParamSpec("true_state_every", 1, "publish true_state every N samples", "int", lo=1, hi=1000,
                   read_only=True),
-        ParamSpec("wait_for_controller", True, "hold sample 0 until gap has a subscriber and "
-                  "coil_current a publisher", "bool", read_only=True),
+        ParamSpec("wait_for_controller", True, "hold sample 0 until gap has wait_for_subscribers "
+                  "subscribers and coil_current a publisher", "bool", read_only=True),
+        ParamSpec("wait_for_subscribers", 1, "with wait_for_controller: the gap subscribers to wait "
+                  "for (2 = the controller and a recorder, so the bag has sample 0)", "int", lo=1,
+                  hi=100, read_only=True),
         ParamSpec("rt_priority", 0, "SCHED_FIFO priority of the 1 kHz loop thread (0: normal "
                   "scheduling)", "int", lo=0, hi=99, read_only=True),
         ParamSpec("mass_kg", p.mass_kg, "ball mass (nominal 0.357 kg; Table II: 0.197 kg)",
@@ -141,6 +145,7 @@ class PlantSimNode(ValidatedNode):
         self.lockstep_latency_s = gp("lockstep_latency_s").value
         self.true_state_every = gp("true_state_every").value
         self.wait_for_controller = gp("wait_for_controller").value
+        self.wait_for_subscribers = gp("wait_for_subscribers").value
         self.rt_priority = gp("rt_priority").value
         cfg = SimConfig(params=NOMINAL, delay_s=gp("delay_s").value, noise_std_m=gp("noise_std_m").value,
                         force_disturbance_N=gp("force_disturbance_N").value, sensor_gain=gp("sensor_gain").value,
@@ -158,6 +163,7 @@ class PlantSimNode(ValidatedNode):
 
         # counters and rings (written under the lock, read by the diagnostics timer)
         self.published = 0
+        self.published_true_state = 0
         self.commands = 0
         self.answered = 0  # distinct samples answered by a command echoing their stamp
         self.unmatched = 0  # commands whose stamp matches no recent sample
@@ -282,7 +288,7 @@ class PlantSimNode(ValidatedNode):
     def _wait_for_peers(self) -> None:
         t_log = time.monotonic()
         while not self._stop.is_set():
-            if (self.pub_gap.get_subscription_count() > 0
+            if (self.pub_gap.get_subscription_count() >= self.wait_for_subscribers
                     and self.count_publishers("coil_current") > 0):
                 time.sleep(0.3)  # let discovery of the return path settle both ways
                 return
@@ -392,6 +398,7 @@ class PlantSimNode(ValidatedNode):
                 state_msg.velocity[0] = vel
                 state_msg.effort[0] = cur
                 pub_state.publish(state_msg)
+                self.published_true_state += 1
             if lockstep:
                 with self._lock:
                     if not self._flags[k % RING]:
@@ -412,6 +419,7 @@ class PlantSimNode(ValidatedNode):
         """The whole run's probes, for ``--stats-out`` (gimc bench)."""
         with self._lock:
             return {"published": self.published, "expected": self._k + 1,
+                    "published_true_state": self.published_true_state,
                     "tick_lateness_ns": self.probe_late.tolist() if self.probe_late else [],
                     "latency_ns": self.probe_lat.a[: self._k + 1].tolist() if self.probe_lat else [],
                     "gap_m": self.sim.gap_m, "contact": self.sim.contact,

@@ -1,0 +1,127 @@
+"""recorder_node: every message of the service's topics into a rosbag2 bag (MCAP, version 9).
+
+For pip installs, where ``ros2 bag record`` is not available; the bag it writes is an ordinary
+rosbag2 bag (``metadata.yaml`` + ``.mcap``) that ``ros2 bag info`` and ``ros2 bag play`` read.
+Topics and types: :data:`gimc_ros.recording.RECORD_TOPICS` (relative names, so a namespace
+remap records that rig). Messages are taken serialised (``raw=True``) and written with their
+receive time; nothing is deserialised.
+
+QoS: the 1 kHz streams are published best effort (a retransmission would come too late for the
+loop), so the recorder reads them best effort too -- a reliable reader would not match -- but
+keeps up to ``--depth`` messages per topic (default 2000, 2 s at 1 kHz): a sample is lost only
+if this process falls that far behind. Latched topics (events, active_controller) are read
+reliable + transient local, /diagnostics reliable. The test ``tests/test_recording.py``
+records a 30 s run at 1 kHz and checks every published sample against the bag.
+
+``--stats-out PATH`` writes the per-topic counts at exit; the same counts are logged.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import rclpy
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from gimc_ros.recording import RECORD_TOPICS, BagWriter
+
+from .common import EXECUTORS, init_rclpy, make_executor, spin_until_shutdown, write_stats
+
+
+def _qos(kind: str, depth: int) -> QoSProfile:
+    if kind == "sensor":
+        return QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST,
+                          depth=depth, durability=DurabilityPolicy.VOLATILE)
+    if kind == "latched":
+        return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
+                          depth=100, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=100)
+
+
+def _import_type(msgtype: str):
+    import importlib
+
+    pkg, _, name = msgtype.split("/")
+    return getattr(importlib.import_module(f"{pkg}.msg"), name)
+
+
+class RecorderNode(Node):
+    def __init__(self, out: str, topics: list[str], depth: int = 2000, **kw):
+        super().__init__("recorder", **kw)
+        self.writer = BagWriter(out)
+        self.counts: dict[str, int] = {}
+        self._subs = []
+        for name in topics:
+            msgtype, kind = RECORD_TOPICS[name]
+            full = self.resolve_topic_name(name)  # namespace and remaps applied
+            conn = self.writer.add(full, msgtype)
+            self.counts[full] = 0
+            self._subs.append(self.create_subscription(_import_type(msgtype), name, self._make_cb(conn, full),
+                                                       _qos(kind, depth), raw=True))
+        self.get_logger().info(f"recording {', '.join(self.counts)} to {out}")
+
+    def _make_cb(self, conn, topic: str):
+        write, counts, now = self.writer.write, self.counts, time.time_ns
+
+        def cb(data: bytes) -> None:
+            write(conn, now(), data)
+            counts[topic] += 1
+
+        return cb
+
+    def publishers_matched(self) -> dict:
+        return {t: self.count_publishers(t) for t in self.counts}
+
+    def close(self) -> dict:
+        self.writer.close()
+        self.get_logger().info("bag closed: " + ", ".join(f"{t} {n}" for t, n in self.counts.items()))
+        return dict(self.counts)
+
+
+def main(argv=None) -> int:
+    from rclpy.utilities import remove_ros_args
+
+    argv = list(sys.argv if argv is None else argv)
+    ap = argparse.ArgumentParser(prog="recorder_node", description=__doc__.split("\n")[0])
+    ap.add_argument("--out", required=True, help="bag directory to create (must not exist)")
+    ap.add_argument("--topics", default=",".join(RECORD_TOPICS),
+                    help=f"comma-separated topics (default: all of {', '.join(RECORD_TOPICS)})")
+    ap.add_argument("--depth", type=int, default=2000, help="history kept per 1 kHz topic (default 2000)")
+    ap.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    ap.add_argument("--executor", choices=EXECUTORS, default=os.environ.get("GIMC_EXECUTOR", "events"))
+    ap.add_argument("--stats-out", default=None, metavar="PATH", help="per-topic counts as JSON at exit")
+    ours = ap.parse_args(remove_ros_args(argv)[1:])
+    topics = [t.strip() for t in ours.topics.split(",") if t.strip()]
+    bad = [t for t in topics if t not in RECORD_TOPICS]
+    if bad or not topics:
+        print(f"recorder_node: unknown topic(s) {bad or topics!r}; allowed: {', '.join(RECORD_TOPICS)}",
+              file=sys.stderr)
+        return 2
+    if not (1 <= ours.depth <= 1_000_000):
+        print(f"recorder_node: --depth {ours.depth} must be in [1, 1000000]", file=sys.stderr)
+        return 2
+    if ours.duration is not None and not (0 < ours.duration <= 86400):
+        print(f"recorder_node: --duration {ours.duration} must be in (0, 86400] s", file=sys.stderr)
+        return 2
+    stop = init_rclpy(argv)
+    try:
+        node = RecorderNode(ours.out, topics, ours.depth)
+    except (FileExistsError, OSError) as e:
+        print(f"recorder_node: {e}", file=sys.stderr)
+        rclpy.shutdown()
+        return 2
+    if ours.duration is not None:
+        node.create_timer(ours.duration, stop.set)
+    result = {}
+    spin_until_shutdown(node, make_executor(ours.executor), stop,
+                        on_stop=lambda: result.update(node.close()))
+    if ours.stats_out:
+        write_stats(ours.stats_out, {"recorded": result, "bag": ours.out})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

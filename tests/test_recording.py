@@ -1,0 +1,97 @@
+"""Recording (issue 5, item 6): a 30 s run at 1 kHz, real time, recorded by recorder_node into a
+rosbag2 bag (MCAP); every sample the nodes say they published is in the file, which reads back.
+Real processes over real DDS (LOCALHOST, a domain of its own)."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import time
+
+import numpy as np
+import yaml
+
+from gimc_ros.recording import completeness, read_bag
+
+RUN_S = 30.0
+FAULT_AT_S = 10.0  # wall-clock seconds into the run: the 1.5 ms delay, so the bag has a switch
+
+
+def _wait_log(nodes, which, text, timeout):
+    end = time.monotonic() + timeout
+    while text not in nodes.log(which):
+        nodes.alive()
+        assert time.monotonic() < end, f"{which}: no {text!r} within {timeout} s:\n{nodes.log(which)[-2000:]}"
+        time.sleep(0.05)
+
+
+def _stop(proc, timeout=15.0) -> int:
+    os.killpg(proc.pid, signal.SIGINT)
+    return proc.wait(timeout=timeout)
+
+
+def test_record_30s_run_every_published_sample_in_the_bag(nodes, ros_domain, tmp_path):
+    from gimc_ros.ros_cli import RosSession
+
+    bag_dir, st = tmp_path / "bag", {k: tmp_path / f"{k}.json" for k in ("plant", "controller", "recorder")}
+    rec = nodes.start("recorder", node_args=("--out", str(bag_dir), "--stats-out", str(st["recorder"])))
+    _wait_log(nodes, "recorder", "recording", 30)
+    ctl = nodes.start("controller", node_args=("--stats-out", str(st["controller"])))
+    _wait_log(nodes, "controller", "executor:", 30)
+    # the plant holds sample 0 until the controller *and* the recorder subscribe to gap
+    plant = nodes.start("plant", "-p", "wait_for_subscribers:=2",
+                        node_args=("--duration", str(RUN_S), "--stats-out", str(st["plant"])))
+    s = RosSession("pytest_rec", domain=ros_domain)
+    try:
+        _wait_log(nodes, "plant", "simulation running", 30)
+        time.sleep(FAULT_AT_S)
+        ok, reason = s.set_param("/plant_sim", "delay_s", 0.0015)
+        assert ok, reason
+    finally:
+        s.close()
+    assert plant.wait(timeout=RUN_S + 60) == 0, nodes.log("plant")[-3000:]
+    time.sleep(0.5)  # the last commands reach the recorder
+    assert _stop(ctl) == 0, nodes.log("controller")[-3000:]
+    time.sleep(0.5)
+    assert _stop(rec) == 0, nodes.log("recorder")[-3000:]
+
+    plant_st = json.loads(st["plant"].read_text())
+    ctl_st = json.loads(st["controller"].read_text())
+    rec_st = json.loads(st["recorder"].read_text())
+    assert plant_st["published"] == plant_st["expected"] == int(RUN_S * 1000)
+
+    # the file is an ordinary rosbag2 bag: metadata.yaml + one .mcap, counts in the metadata
+    meta = yaml.safe_load((bag_dir / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert meta["storage_identifier"] == "mcap" and meta["version"] == 9
+    assert [p.suffix for p in bag_dir.iterdir() if p.name != "metadata.yaml"] == [".mcap"]
+
+    bag = read_bag(bag_dir)  # reads back: every message deserialised
+    assert bag.counts == bag.metadata_counts == rec_st["recorded"]
+    res = completeness(bag, plant_st, ctl_st)
+    print("recording: " + ", ".join(f"{t} {v['recorded']}/{v['published']}" for t, v in res["topics"].items()))
+    for topic, v in res["topics"].items():
+        assert v["missing"] == 0, f"{topic}: {v['missing']} published samples not in the bag ({res})"
+    assert res["gap_stamps_increasing"]
+    assert res["commands_echo_recorded_samples"] == ctl_st["published"]  # every answer names its sample
+    assert ctl_st["published"] >= 0.99 * plant_st["published"]
+
+    # the content is the run: finite values, 1 ms stamps, the delay fault switched the controller
+    gap = bag.values("gap", "range")
+    assert np.all(np.isfinite(gap)) and np.all(np.abs(gap - 5e-3) < 2e-3)
+    gs = bag.stamps_ns("gap")
+    assert np.median(np.diff(gs)) == 1_000_000
+    cur = np.array([m.effort[0] for m in bag.messages[bag.topic("coil_current")]])
+    assert np.all(np.isfinite(cur)) and np.all((0.0 <= cur) & (cur <= 2.0))
+    assert np.all(np.isfinite(bag.values("residual"))) and np.all(np.isfinite(bag.values("residual_f")))
+    # after the delay fault the latched switch is on (in real time on this shared VM a stall of a
+    # few ms can trip the detector earlier: that is the detector's business, not the recording's)
+    sw = bag.values("switch_state").astype(bool)
+    assert sw[-1000:].all(), "switch not on after the delay fault"
+    print(f"recording: first switch at answer {int(np.argmax(sw))} of {len(sw)}")
+    events = [json.loads(m.data) for m in bag.messages[bag.topic("events")]]
+    assert any(e.get("kind") == "param" and e.get("name") == "delay_s" for e in events)
+    assert [m.data for m in bag.messages[bag.topic("active_controller")]][-2:] in (["K", "SAFE"], ["K"])
+    assert bag.counts[bag.topic("/diagnostics")] >= 2 * RUN_S * 0.8  # two nodes at 1 Hz
+    assert math.isclose((bag.log_ns[bag.topic("gap")][-1] - bag.log_ns[bag.topic("gap")][0]) * 1e-9,
+                        RUN_S, abs_tol=1.0)
