@@ -126,3 +126,61 @@ def test_bad_measurements_are_held_counted_and_reported(nodes, probe):
     assert d["bad_measurements"] == 5
     assert all(np.isfinite(cmds)) and all(0.0 <= c <= 2.0 for c in cmds)
     nodes.alive()
+
+
+def _diag_after(probe, node, t_wall):
+    with probe.lock:
+        return [v for s, v in probe.diag.get(node, []) if s >= t_wall]
+
+
+def test_overload_on_both_cores_nothing_crashes_misses_counted_loop_recovers(nodes, probe):
+    """Four busy processes (two per core, normal priority like the nodes) for 5 s, real time,
+    default scheduling: both nodes keep running, what the overload costs is counted on
+    /diagnostics, and once the load stops the loop is back at 1 kHz with the ball at X."""
+    import subprocess
+    import sys
+
+    nodes.start("plant", *REALTIME)
+    nodes.start("controller")
+    probe.wait_sim(1.0, timeout=60, procs=nodes)
+    time.sleep(2.5)
+    t0 = time.time()
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"], start_new_session=True)
+            for _ in range(2 * (os.cpu_count() or 2))]
+    try:
+        time.sleep(5.0)
+        nodes.alive()
+    finally:
+        for h in hogs:
+            os.killpg(h.pid, signal.SIGKILL)
+            h.wait(timeout=5)
+    t1 = time.time()
+    time.sleep(4.0)
+    nodes.alive()
+    assert not nodes.log("plant").count("Traceback") and not nodes.log("controller").count("Traceback")
+
+    plant = {k: _diag_after(probe, "/plant_sim", t) for k, t in (("before", t0 - 2.0), ("after", t1 + 1.5))}
+    ctl = {k: _diag_after(probe, "/controller", t) for k, t in (("before", t0 - 2.0), ("after", t1 + 1.5))}
+    assert plant["before"] and ctl["before"] and len(plant["after"]) >= 2 and len(ctl["after"]) >= 2
+    p0, c0 = plant["before"][0], ctl["before"][0]  # the last period before the load
+    p1, c1 = plant["after"][0], ctl["after"][0]  # a period from 1.5 s after it
+    pe, ce = plant["after"][-1], ctl["after"][-1]
+    cost = {"plant late ticks": p1["late_ticks"] - p0["late_ticks"],
+            "plant unanswered samples": (p1["published"] - p1["answered"]) - (p0["published"] - p0["answered"]),
+            "plant stall skips": p1["stall_skips"] - p0["stall_skips"],
+            "controller missed samples": c1["missed_samples"] - c0["missed_samples"],
+            "controller lost-peer events": c1["lost_peer_events"] - c0["lost_peer_events"]}
+    g = probe.gaps()
+    print("overload cost (5 s, %d hogs): %s; max |gap - X| over the run %.3f mm, contacts %s; after: "
+          "rate %.0f Hz, answered %.0f Hz, latency p99 %.0f us"
+          % (len(hogs), cost, np.max(np.abs(g[:, 1] - X)) * 1e3, probe.contacts(), pe["rate_hz"],
+             pe["answer_rate_hz"], pe["latency_p99_us"]))
+    for v in cost.values():
+        assert v >= 0  # counters only count up
+    # recovered: the last periods run at 1 kHz, answered, nothing new missed, not in the safe state
+    for p in plant["after"][1:]:
+        assert 950 <= p["rate_hz"] <= 1050 and p["answer_rate_hz"] >= 950, p
+    assert pe["late_ticks"] - p1["late_ticks"] <= 0.01 * (pe["published"] - p1["published"]) + 5
+    assert ce["missed_samples"] - c1["missed_samples"] <= 0.01 * (ce["received"] - c1["received"]) + 5
+    assert not ce["lost_peer"] and ce["active_controller"] in ("K0", "K")
+    assert_levitated(probe, t_from=probe.t_sim - 1.0, min_samples=50)
