@@ -14,6 +14,7 @@ controller:
                           #   q_reset (zero Q's only), running (nothing: the paper's structure)
     ramp_s: 0.0           # [0, 10] s  time for q's gain to move between 0 and 1 on a switch
     # --- read-only ---------------------------------------------------------------------------
+    stale_after_s: 0.01         # [0.002, 0.5] s  no measurement this long: noticed, ERROR at once
     lost_peer_timeout_s: 0.25   # [0.002, 1] s  no measurement this long: coil off (safe state), ERROR
     diagnostics_period_s: 1.0   # [0.1, 60] s  period of /diagnostics
     rt_priority: 0              # SCHED_FIFO priority of the executor thread (0 = normal scheduling)

@@ -41,12 +41,23 @@ def test_lost_plant_safe_state_then_reinitialised_on_return(nodes, probe):
     probe.wait_sim(1.5, timeout=60, procs=nodes)
     assert_levitated(probe, 0.5, min_samples=40)
     n_kill = len(_active_names(probe))
+    with probe.lock:
+        n_diag = len(probe.diag.get("/controller", []))
     os.killpg(plant.pid, signal.SIGKILL)
     t_kill = time.monotonic()
+
+    def stale_seen():
+        with probe.lock:
+            return any(v.get("stale") is True for _, v in probe.diag.get("/controller", [])[n_diag:])
+
+    _wait(stale_seen, 5.0, "the controller's stale report on /diagnostics")
+    notice_s = time.monotonic() - t_kill
     _wait(lambda: "SAFE" in _active_names(probe)[n_kill:], 5.0, "the controller's SAFE state")
     detect_s = time.monotonic() - t_kill
-    # within the watchdog (250 ms) plus DDS delivery to this probe on a loaded 2-core machine
-    assert detect_s < 1.0, detect_s
+    # noticed within stale_after_s (10 ms) + the 5 ms check, plus delivery to this probe on a
+    # loaded 2-core machine; safe state within the watchdog's 250 ms plus the same
+    assert notice_s < 0.2, notice_s
+    assert notice_s < detect_s < 1.0, (notice_s, detect_s)
     _wait(lambda: last_diag(probe, "/controller", "lost_peer")[1]["lost_peer"] in (True, "True"), 5.0,
           "lost_peer on /diagnostics")
     plant.wait(5)
@@ -67,7 +78,10 @@ def test_lost_plant_safe_state_then_reinitialised_on_return(nodes, probe):
     assert len(g) > 40, f"only {len(g)} true_state samples"
     assert np.max(np.abs(g[:, 1] - X)) < 0.5e-3 and not probe.contacts(), (np.max(np.abs(g[:, 1] - X)), probe.contacts())
     assert "K0" in _active_names(probe)[n_before:]
-    print(f"lost plant detected after {detect_s * 1e3:.1f} ms (wall, at the probe)")
+    _, d = last_diag(probe, "/controller", "stale_events")
+    assert d["stale_events"] >= 1 and d["lost_peer_events"] >= 1
+    print(f"lost plant: noticed (stale, ERROR) after {notice_s * 1e3:.1f} ms, SAFE after "
+          f"{detect_s * 1e3:.1f} ms (wall, at the probe)")
 
 
 def test_lost_controller_plant_reports_drop_reset_and_new_controller_catches(nodes, probe):

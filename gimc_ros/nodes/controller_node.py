@@ -68,6 +68,10 @@ def controller_specs(threshold: float) -> list[ParamSpec]:
                   lo=0.0, hi=10.0, unit="s"),
         ParamSpec("rt_priority", 0, "SCHED_FIFO priority of the executor thread (0: normal "
                   "scheduling)", "int", lo=0, hi=99, read_only=True),
+        ParamSpec("stale_after_s", 0.01, "no measurement for this long = measurements stale: "
+                  "noticed (counted, logged, ERROR on /diagnostics at once); the plant keeps the last "
+                  "command; must be below lost_peer_timeout_s", lo=0.002, hi=0.5, unit="s",
+                  read_only=True),
         ParamSpec("lost_peer_timeout_s", 0.25, "no measurement for this long = lost peer: coil off "
                   "(the safe state), ERROR on /diagnostics, states re-initialised when measurements "
                   "return", lo=0.002, hi=1.0, unit="s", read_only=True),
@@ -117,12 +121,19 @@ class ControllerNode(ValidatedNode):
         self.create_subscription(Range, "gap", self._on_gap, LOOP_READER_QOS)
         self.create_service(Trigger, "~/reset", self._on_reset)
         self.create_timer(gp("diagnostics_period_s").value, self._publish_diagnostics)
-        # lost-peer watchdog: checked every half timeout, off the hot path
-        self.lost_timeout_ns = int(gp("lost_peer_timeout_s").value * 1e9)
+        # measurement watchdog, off the hot path, checked every half stale time: stale after
+        # stale_after_s (noticed, reported), lost peer after lost_peer_timeout_s (safe state)
+        stale_s, lost_s = gp("stale_after_s").value, gp("lost_peer_timeout_s").value
+        if not stale_s < lost_s:
+            raise ValueError(f"stale_after_s = {stale_s!r} must be below lost_peer_timeout_s = {lost_s!r}")
+        self.stale_ns = int(stale_s * 1e9)
+        self.lost_timeout_ns = int(lost_s * 1e9)
+        self.stale = False
+        self.stale_events = 0
         self.lost = False
         self.lost_events = 0
         self._last_rx_mono = 0
-        self.create_timer(gp("lost_peer_timeout_s").value / 2, self._watchdog)
+        self.create_timer(stale_s / 2, self._watchdog)
         self.plant_lockstep = False
         self.create_subscription(String, "events", self._on_plant_event, LATCHED_QOS)
         off = JointState()
@@ -193,6 +204,15 @@ class ControllerNode(ValidatedNode):
         if self.lost or not self._last_rx_mono or self.plant_lockstep:
             return
         quiet = time.monotonic_ns() - self._last_rx_mono
+        if not self.stale and quiet > self.stale_ns:
+            # noticed: nothing to command without a measurement (the plant holds the last
+            # current); reported at once, not at the next diagnostics period
+            self.stale = True
+            self.stale_events += 1
+            self.get_logger().warning(f"no measurement for {quiet * 1e-6:.1f} ms: measurements stale "
+                                      f"(coil off after {self.lost_timeout_ns * 1e-6:.0f} ms)",
+                                      throttle_duration_sec=5.0)
+            self._publish_diagnostics()
         if quiet > self.lost_timeout_ns:
             # safe state: coil off (the ball drops onto its support, harmless), nothing integrates
             self.lost = True
@@ -215,8 +235,10 @@ class ControllerNode(ValidatedNode):
         t_rx = time.time_ns()
         p0 = time.perf_counter_ns()
         self._last_rx_mono = time.monotonic_ns()
-        if self.lost:
-            self._recover()
+        if self.stale:
+            self.stale = False  # a gap shorter than the lost-peer timeout: the loop just goes on
+            if self.lost:
+                self._recover()
         st = msg.header.stamp
         sns = st.sec * 1_000_000_000 + st.nanosec
         res = self.stepper.step(msg.range, self.reference_m)
@@ -288,6 +310,7 @@ class ControllerNode(ValidatedNode):
             "last_switch_stamp_ns": self.last_switch_stamp_ns, "q_gain": st.q_gain,
             "active_controller": self._active, "mode": st.mode, "rule": st.switch.rule,
             "threshold": st.threshold, "reference_m": self.reference_m,
+            "stale": self.stale, "stale_events": self.stale_events,
             "lost_peer": self.lost, "lost_peer_events": self.lost_events,
         }
 
@@ -306,6 +329,10 @@ class ControllerNode(ValidatedNode):
         s.hardware_id = "gimc_ros/controller"
         if self.lost:
             s.level, s.message = DiagnosticStatus.ERROR, "lost peer: no measurements, coil off (safe state)"
+        elif self.stale:
+            s.level, s.message = DiagnosticStatus.ERROR, (
+                f"measurements stale: none for > {self.stale_ns * 1e-6:.0f} ms, coil off at "
+                f"{self.lost_timeout_ns * 1e-6:.0f} ms")
         elif d["received"] == 0:
             s.level, s.message = DiagnosticStatus.WARN, "no measurement received yet"
         elif d["bad_measurements"] > self._bad_seen:
