@@ -141,10 +141,14 @@ def completeness(bag: Bag, plant: dict, controller: dict) -> dict:
         expect["true_state"] = int(plant["published_true_state"])
     out = {"topics": {}}
     for name, n in expect.items():
-        got = bag.counts.get(bag.topic(name), 0)
+        try:
+            got = bag.counts[bag.topic(name)]
+        except KeyError:  # not recorded at all
+            got = 0
         out["topics"][name] = {"published": n, "recorded": got, "missing": n - got}
-    gs = bag.stamps_ns("gap")
-    cs = bag.stamps_ns("coil_current")
+    have = {t.rsplit("/", 1)[-1] for t in bag.counts}
+    gs = bag.stamps_ns("gap") if "gap" in have else np.zeros(0, dtype=np.int64)
+    cs = bag.stamps_ns("coil_current") if "coil_current" in have else np.zeros(0, dtype=np.int64)
     out["gap_stamps_increasing"] = bool(len(gs) < 2 or np.all(np.diff(gs) > 0))
     out["commands_echo_recorded_samples"] = int(np.isin(cs, gs).sum())
     out["commands"] = int(len(cs))

@@ -629,9 +629,12 @@ def _cmd_record(args) -> int:
     from gimc_ros.nodes import recorder_node
 
     argv = ["recorder_node", "--out", args.out]
-    for flag, v in (("--topics", args.topics), ("--duration", args.duration), ("--stats-out", args.stats_out)):
+    for flag, v in (("--topics", args.topics), ("--duration", args.duration), ("--stats-out", args.stats_out),
+                    ("--depth", args.depth)):
         if v is not None:
             argv += [flag, str(v)]
+    if args.namespace:
+        argv += ["--ros-args", "-r", f"__ns:={args.namespace}"]
     return recorder_node.main(argv)
 
 
@@ -678,6 +681,8 @@ def add_subcommands(subparsers) -> None:
     p.add_argument("--topics", default=None, help="comma-separated topics (default: all)")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     p.add_argument("--stats-out", default=None, metavar="PATH", help="per-topic counts as JSON at exit")
+    p.add_argument("--depth", type=int, default=None, help="history kept per 1 kHz topic (default 2000)")
+    p.add_argument("--namespace", default=None, help="record the rig in this namespace, e.g. /rig2")
     p.set_defaults(func=_cmd_record)
 
     p = subparsers.add_parser("monitor", help="live text view of gap, current, |r| vs J_th, mode")

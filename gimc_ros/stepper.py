@@ -73,8 +73,11 @@ class GimcStepper:
     and Q hold that history; the same realisation with g = 1 equals K only in its transfer
     function, and from those states its first milliseconds kick the ball (measured: with a
     light mass and 2.5-3 ms delay, a touch within 10 ms of the switch, while K started fresh at
-    the same instant recovers). 'k_reset' zeroes them: K from zero state, bumpless in the
-    sense that matters here (`gimc study sweep`, `gimc study switching`); ``arm_after_s``, the detector ignores |r| for this long after start or
+    the same instant recovers). 'k_reset' zeroes them: with the hard switch (``ramp_s`` 0,
+    the default) the loop is then K from zero state, bumpless in the sense that matters here
+    (`gimc study sweep`, `gimc study switching`); with a ramp it is K0 + g Q from zero states.
+    States are re-initialised only at a switch-on from g = 0 (a rule that switches back and
+    forth, e.g. memoryless, re-initialises at each full switch-on); ``arm_after_s``, the detector ignores |r| for this long after start or
     reset (measured: start-up transients of the live service otherwise latch the switch
     before any fault).  The paper's hard switch is ``rule='memoryless', ramp_s=0, switch_init='running'``.
 
@@ -259,7 +262,9 @@ class GimcStepper:
             on = self.switch.update(abs_r, t) if self.k >= self._arm_k else False
         else:
             on = mode == "k"
-        if on and not self.result.switch_on and self._init:  # once per switch-on
+        # once per switch-on, and only from the loop fully on K0 (g = 0): a switch-on in the
+        # middle of a ramp back keeps the states (a reset with q partly applied would kick)
+        if on and not self.result.switch_on and self._init and self.q_gain == 0.0:
             if self._init == 2:  # k_reset: K from zero state (H keeps its state)
                 v[self._skoq] = 0.0
                 np.dot(self._Cout, v, out=out)

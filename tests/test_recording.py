@@ -38,7 +38,8 @@ def test_record_30s_run_every_published_sample_in_the_bag(nodes, ros_domain, tmp
     rec = nodes.start("recorder", node_args=("--out", str(bag_dir), "--stats-out", str(st["recorder"])))
     _wait_log(nodes, "recorder", "recording", 30)
     ctl = nodes.start("controller", node_args=("--stats-out", str(st["controller"])))
-    _wait_log(nodes, "controller", "executor:", 30)
+    for topic in ("coil_current", "residual", "residual_f", "switch_state"):  # matched, so the
+        _wait_log(nodes, "recorder", f"matched /{topic} ", 30)              # bag has answer 0
     # the plant holds sample 0 until the controller *and* the recorder subscribe to gap
     plant = nodes.start("plant", "-p", "wait_for_subscribers:=2",
                         node_args=("--duration", str(RUN_S), "--stats-out", str(st["plant"])))

@@ -44,20 +44,21 @@ def test_lost_plant_safe_state_then_reinitialised_on_return(nodes, probe):
     with probe.lock:
         n_diag = len(probe.diag.get("/controller", []))
     os.killpg(plant.pid, signal.SIGKILL)
-    t_kill = time.monotonic()
+    t_kill, t_kill_wall = time.monotonic(), time.time()
 
-    def stale_seen():
+    def stale_report():
         with probe.lock:
-            return any(v.get("stale") is True for _, v in probe.diag.get("/controller", [])[n_diag:])
+            st = [s for s, v in probe.diag.get("/controller", [])[n_diag:] if v.get("stale") is True]
+        return st[0] if st else None
 
-    _wait(stale_seen, 5.0, "the controller's stale report on /diagnostics")
-    notice_s = time.monotonic() - t_kill
+    # the controller's own time of notice: the stamp of the status it publishes at once
+    notice_s = _wait(stale_report, 5.0, "the controller's stale report on /diagnostics") - t_kill_wall
     _wait(lambda: "SAFE" in _active_names(probe)[n_kill:], 5.0, "the controller's SAFE state")
     detect_s = time.monotonic() - t_kill
-    # noticed within stale_after_s (10 ms) + the 5 ms check, plus delivery to this probe on a
-    # loaded 2-core machine; safe state within the watchdog's 250 ms plus the same
-    assert notice_s < 0.2, notice_s
-    assert notice_s < detect_s < 1.0, (notice_s, detect_s)
+    # noticed within stale_after_s (10 ms) + the 5 ms check (+ scheduling on a loaded 2-core
+    # machine), long before the safe state: the watchdog's 250 ms plus delivery to this probe
+    assert 0.005 <= notice_s < 0.1, notice_s
+    assert 0.24 <= detect_s < 1.0, detect_s
     _wait(lambda: last_diag(probe, "/controller", "lost_peer")[1]["lost_peer"] in (True, "True"), 5.0,
           "lost_peer on /diagnostics")
     plant.wait(5)
@@ -80,8 +81,8 @@ def test_lost_plant_safe_state_then_reinitialised_on_return(nodes, probe):
     assert "K0" in _active_names(probe)[n_before:]
     _, d = last_diag(probe, "/controller", "stale_events")
     assert d["stale_events"] >= 1 and d["lost_peer_events"] >= 1
-    print(f"lost plant: noticed (stale, ERROR) after {notice_s * 1e3:.1f} ms, SAFE after "
-          f"{detect_s * 1e3:.1f} ms (wall, at the probe)")
+    print(f"lost plant: noticed (stale, ERROR) {notice_s * 1e3:.1f} ms after the kill (the "
+          f"controller's stamp), SAFE seen at the probe after {detect_s * 1e3:.1f} ms")
 
 
 def test_lost_controller_plant_reports_drop_reset_and_new_controller_catches(nodes, probe):
@@ -160,7 +161,7 @@ def test_overload_on_both_cores_nothing_crashes_misses_counted_loop_recovers(nod
     time.sleep(2.5)
     t0 = time.time()
     hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"], start_new_session=True)
-            for _ in range(2 * (os.cpu_count() or 2))]
+            for _ in range(2 * len(os.sched_getaffinity(0)))]
     try:
         time.sleep(5.0)
         nodes.alive()
@@ -191,6 +192,8 @@ def test_overload_on_both_cores_nothing_crashes_misses_counted_loop_recovers(nod
              pe["answer_rate_hz"], pe["latency_p99_us"]))
     for v in cost.values():
         assert v >= 0  # counters only count up
+    # the load was real and it was counted (on an idle run these stay at 0-20)
+    assert cost["plant late ticks"] + cost["controller missed samples"] > 50, cost
     # recovered: the last periods run at 1 kHz, answered, nothing new missed, not in the safe state
     for p in plant["after"][1:]:
         assert 950 <= p["rate_hz"] <= 1050 and p["answer_rate_hz"] >= 950, p

@@ -13,11 +13,13 @@ Topics (relative names except /diagnostics):
 ``switch_state``       std_msgs/msg/Bool                pub (best effort, depth 1): switch on
 ``active_controller``  std_msgs/msg/String              pub on change (reliable, transient local):
                                                         'K0', 'K', 'K0->K' / 'K->K0' while q's
-                                                        gain ramps
+                                                        gain ramps, 'SAFE' (lost peer: coil off)
 ``/diagnostics``       diagnostic_msgs/DiagnosticArray  pub ~1 Hz: rate, latency (stamp -> receive,
                                                         same host clock), missed samples (stamp
                                                         gaps > 1.5 Ts), bad measurements,
-                                                        saturations, step time p50/p99
+                                                        saturations, step time p50/p99, stale /
+                                                        lost-peer state; an extra one at once
+                                                        when measurements go stale or return
 =====================  ===============================  =========================================
 
 The hot path (``_on_gap``) allocates nothing it can avoid: the messages are preallocated and
@@ -27,7 +29,10 @@ Parameters (validated; a refusal names the value and the allowed range): ``thres
 (0, 1e-2] m (default: the calibrated J_th, :func:`gimc_ros.design.load_threshold`), ``mode``
 'auto'|'k0'|'k', ``reference_m`` [-2e-3, 3e-3] m (set-point as an offset from X = 5 mm,
 positive = bigger gap), ``rule`` (switch rule, :data:`gimc_ros.detector.SWITCH_RULES`),
-``ramp_s`` [0, 10] s; read-only ``diagnostics_period_s``. Service ``~/reset`` (std_srvs/Trigger)
+``ramp_s`` [0, 10] s, ``switch_init`` 'k_reset'|'q_reset'|'running'; read-only
+``stale_after_s`` [0.002, 0.5] s and ``lost_peer_timeout_s`` [0.002, 1] s (no measurement this
+long: stale, reported; then lost peer, coil off; stale must be the shorter), ``rt_priority``,
+``diagnostics_period_s``. Service ``~/reset`` (std_srvs/Trigger)
 zeroes the controller states and re-arms the switch.
 """
 from __future__ import annotations
@@ -212,7 +217,7 @@ class ControllerNode(ValidatedNode):
             self.get_logger().warning(f"no measurement for {quiet * 1e-6:.1f} ms: measurements stale "
                                       f"(coil off after {self.lost_timeout_ns * 1e-6:.0f} ms)",
                                       throttle_duration_sec=5.0)
-            self._publish_diagnostics()
+            self._publish_diagnostics(event=True)
         if quiet > self.lost_timeout_ns:
             # safe state: coil off (the ball drops onto its support, harmless), nothing integrates
             self.lost = True
@@ -239,6 +244,7 @@ class ControllerNode(ValidatedNode):
             self.stale = False  # a gap shorter than the lost-peer timeout: the loop just goes on
             if self.lost:
                 self._recover()
+            self._publish_diagnostics(event=True)  # once per outage: OK again at once
         st = msg.header.stamp
         sns = st.sec * 1_000_000_000 + st.nanosec
         res = self.stepper.step(msg.range, self.reference_m)
@@ -322,7 +328,9 @@ class ControllerNode(ValidatedNode):
                 "published": self.published, "safe_commands": self.lost_events,
                 "bad_measurements": self.stepper.bad_measurements}
 
-    def _publish_diagnostics(self) -> None:
+    def _publish_diagnostics(self, event: bool = False) -> None:
+        """The 1 Hz status; ``event``: an extra one on a stale / back transition, which leaves
+        the bad-measurement WARN to the next periodic status."""
         d = self.stats()
         s = DiagnosticStatus()
         s.name = f"{self.get_fully_qualified_name()}: control loop"
@@ -343,7 +351,8 @@ class ControllerNode(ValidatedNode):
             s.level, s.message = DiagnosticStatus.OK, f"{d['active_controller']} active"
         s.values = [KeyValue(key=k, value=(f"{v:.6g}" if isinstance(v, float) else str(v)))
                     for k, v in d.items()]
-        self._bad_seen = d["bad_measurements"]
+        if not event:
+            self._bad_seen = d["bad_measurements"]
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()
         arr.status = [s]

@@ -188,7 +188,7 @@ class PlantSimNode(ValidatedNode):
         self.pub_state = self.create_publisher(JointState, "true_state", SENSOR_QOS)
         self.pub_events = self.create_publisher(String, "events", LATCHED_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", DIAG_QOS)
-        self.create_subscription(JointState, "coil_current", self._on_command, LOOP_READER_QOS)
+        self.sub_cmd = self.create_subscription(JointState, "coil_current", self._on_command, LOOP_READER_QOS)
         self.create_service(Trigger, "~/reset", self._on_reset)
         self.add_post_set_parameters_callback(self._post_set)
         self.create_timer(1.0, self._publish_diagnostics)
@@ -288,8 +288,10 @@ class PlantSimNode(ValidatedNode):
     def _wait_for_peers(self) -> None:
         t_log = time.monotonic()
         while not self._stop.is_set():
+            # matched endpoints on both of our sides, not just names in the graph: on a loaded
+            # machine the graph showed the controller ~1.6 s before its commands arrived
             if (self.pub_gap.get_subscription_count() >= self.wait_for_subscribers
-                    and self.count_publishers("coil_current") > 0):
+                    and self.sub_cmd.get_publisher_count() > 0):
                 time.sleep(0.3)  # let discovery of the return path settle both ways
                 return
             if time.monotonic() - t_log > 5.0:

@@ -53,15 +53,28 @@ class RecorderNode(Node):
         super().__init__("recorder", **kw)
         self.writer = BagWriter(out)
         self.counts: dict[str, int] = {}
-        self._subs = []
+        self._subs = {}
         for name in topics:
             msgtype, kind = RECORD_TOPICS[name]
             full = self.resolve_topic_name(name)  # namespace and remaps applied
             conn = self.writer.add(full, msgtype)
             self.counts[full] = 0
-            self._subs.append(self.create_subscription(_import_type(msgtype), name, self._make_cb(conn, full),
-                                                       _qos(kind, depth), raw=True))
+            self._subs[full] = self.create_subscription(_import_type(msgtype), name, self._make_cb(conn, full),
+                                                        _qos(kind, depth), raw=True)
         self.get_logger().info(f"recording {', '.join(self.counts)} to {out}")
+        # log each topic once its first publisher is matched (endpoint matching, not the graph):
+        # start the nodes whose sample 0 must be in the bag after that
+        self._unmatched = set(self._subs)
+        self._match_timer = self.create_timer(0.05, self._check_matched)
+
+    def _check_matched(self) -> None:
+        for t in sorted(self._unmatched):
+            n = self._subs[t].get_publisher_count()
+            if n:
+                self._unmatched.discard(t)
+                self.get_logger().info(f"matched {t} ({n} publisher{'s' if n > 1 else ''})")
+        if not self._unmatched:
+            self._match_timer.cancel()
 
     def _make_cb(self, conn, topic: str):
         write, counts, now = self.writer.write, self.counts, time.time_ns
@@ -71,9 +84,6 @@ class RecorderNode(Node):
             counts[topic] += 1
 
         return cb
-
-    def publishers_matched(self) -> dict:
-        return {t: self.count_publishers(t) for t in self.counts}
 
     def close(self) -> dict:
         self.writer.close()
@@ -94,7 +104,7 @@ def main(argv=None) -> int:
     ap.add_argument("--executor", choices=EXECUTORS, default=os.environ.get("GIMC_EXECUTOR", "events"))
     ap.add_argument("--stats-out", default=None, metavar="PATH", help="per-topic counts as JSON at exit")
     ours = ap.parse_args(remove_ros_args(argv)[1:])
-    topics = [t.strip() for t in ours.topics.split(",") if t.strip()]
+    topics = list(dict.fromkeys(t.strip() for t in ours.topics.split(",") if t.strip()))  # no repeats
     bad = [t for t in topics if t not in RECORD_TOPICS]
     if bad or not topics:
         print(f"recorder_node: unknown topic(s) {bad or topics!r}; allowed: {', '.join(RECORD_TOPICS)}",
@@ -109,7 +119,7 @@ def main(argv=None) -> int:
     stop = init_rclpy(argv)
     try:
         node = RecorderNode(ours.out, topics, ours.depth)
-    except (FileExistsError, OSError) as e:
+    except Exception as e:  # noqa: BLE001 - an existing --out, an unwritable path, rosbags' WriterError
         print(f"recorder_node: {e}", file=sys.stderr)
         rclpy.shutdown()
         return 2
