@@ -11,8 +11,10 @@ Signals per sample k (deviations from the operating point X, I):
     x_k^+ = A_k x_k + B_k e - L_k g q            x_o^+ = (A + L C) x_o + B u_a - L y   (unsaturated)
     x_q^+ = A_q x_q + B_q f                      x_h^+ = A_h x_h + B_h f
 Q's states always run; only its output is gated. At each switch-on the states are
-re-initialised per ``switch_init`` (default 'k_reset': K0's, the observer's and Q's states are
-zeroed, so that from the switch on the loop is K started from zero state; H keeps its state). The observer is driven by the applied (clipped) current, so saturation itself
+re-initialised per ``switch_init`` (default 'bumpless': Q's states zeroed and the model observer
+re-seeded at the measurement, x_o = [y, 0], so f = 0 and q = 0 at the switch instant: the
+command is continuous, and K0's block keeps the integrator state that holds the ball; H keeps
+its state). The observer is driven by the applied (clipped) current, so saturation itself
 produces no residual.
 
 Saturation: the K0 block is realised in observer form driven by the applied current,
@@ -42,8 +44,10 @@ from .detector import Switch
 MODES = ("auto", "k0", "k")
 #: what a switch-on does to the states: 'running' (nothing: Q has run all along, the paper's
 #: structure), 'q_reset' (zero Q's states: q starts from D_Q f), 'k_reset' (zero K0's, the
-#: observer's and Q's states: with g = 1 the y -> u map is K, so the loop is K from zero state)
-SWITCH_INITS = ("running", "q_reset", "k_reset")
+#: observer's and Q's states: with g = 1 the y -> u map is K, so the loop is K from zero state),
+#: 'bumpless' (zero Q's states, observer re-seeded at the measured gap at rest: f = q = 0 at the
+#: switch, K0's states kept)
+SWITCH_INITS = ("running", "q_reset", "k_reset", "bumpless")
 
 
 class StepResult:
@@ -73,13 +77,19 @@ class GimcStepper:
     and Q hold that history; the same realisation with g = 1 equals K only in its transfer
     function, and from those states its first milliseconds kick the ball (measured: with a
     light mass and 2.5-3 ms delay, a touch within 10 ms of the switch, while K started fresh at
-    the same instant recovers). 'k_reset' zeroes them: with the hard switch (``ramp_s`` 0,
-    the default) the loop is then K from zero state, bumpless in the sense that matters here
-    (`gimc study sweep`, `gimc study switching`); with a ramp it is K0 + g Q from zero states.
-    States are re-initialised only at a switch-on from g = 0 (a rule that switches back and
-    forth, e.g. memoryless, re-initialises at each full switch-on); ``arm_after_s``, the detector ignores |r| for this long after start or
-    reset (measured: start-up transients of the live service otherwise latch the switch
-    before any fault).  The paper's hard switch is ``rule='memoryless', ramp_s=0, switch_init='running'``.
+    the same instant recovers). The fault's history sits in the observer (its prediction has
+    drifted from the measurement: f is large, and q = D_Q f + ... kicks) and in Q. 'bumpless'
+    (the default) re-seeds the observer at the measured gap, at rest, and zeroes Q: f = q = 0
+    at the switch instant, so the command is continuous, and K0's block keeps the integrator
+    state that holds the ball at the set-point. 'k_reset' zeroes K0's states too: with the
+    hard switch the loop is then exactly K from zero state (tested), which is as good after a
+    fault at X but has to rebuild the holding current at any other set-point (measured: a 1 mm
+    step, then the 1.5 ms delay: 0.43 mm excursion after the switch, 0.26 mm with 'bumpless').
+    Both fix the switch-on kick (`gimc study sweep`, `gimc study switching`). States are
+    re-initialised only at a switch-on from g = 0 (a rule that switches back and forth, e.g.
+    memoryless, re-initialises at each full switch-on). ``arm_after_s``: the detector ignores
+    |r| for this long after start or reset (measured: start-up transients of the live service
+    otherwise latch the switch before any fault).  The paper's hard switch is ``rule='memoryless', ramp_s=0, switch_init='running'``.
 
     ``step(gap_m, reference_m)``: ``gap_m`` is the measured absolute gap (m); ``reference_m`` the
     set-point as an offset from the operating gap X (m, positive = lower). Returns a
@@ -92,7 +102,7 @@ class GimcStepper:
 
     def __init__(self, design: GimcDesign, threshold: float, mode: str = "auto",
                  rule: str = "latched", off_ratio: float = 0.5, dwell_s: float = 0.5,
-                 ramp_s: float = 0.0, switch_init: str = "k_reset", arm_after_s: float = 0.5):
+                 ramp_s: float = 0.0, switch_init: str = "bumpless", arm_after_s: float = 0.5):
         self.design = d = design
         if mode not in MODES:
             raise ValueError(f"mode {mode!r} is not one of {MODES}")
@@ -159,6 +169,9 @@ class GimcStepper:
         self._x_next = [self._v[1][:n], self._v[0][:n]]  # views: x^+ of buffer i goes to the other
         self._sq = sq
         self._skoq = slice(0, nk + no + nq)  # K0 block, observer and Q: zeroed by 'k_reset'
+        self._so = so
+        #: 'bumpless' re-seeds the observer at x_o = c y with C c = 1 (C = [1, 0]: position y, at rest)
+        self._xo_seed = G.C[0] / float(G.C[0] @ G.C[0])
         self._qd = float(Q.D[0, 0])
         self._out = np.zeros(4)
         self._cur = 0
@@ -263,10 +276,15 @@ class GimcStepper:
         else:
             on = mode == "k"
         # once per switch-on, and only from the loop fully on K0 (g = 0): a switch-on in the
-        # middle of a ramp back keeps the states (a reset with q partly applied would kick)
-        if on and not self.result.switch_on and self._init and self.q_gain == 0.0:
-            if self._init == 2:  # k_reset: K from zero state (H keeps its state)
-                v[self._skoq] = 0.0
+        # middle of a ramp back keeps the states (a reset with q partly applied would kick);
+        # not at sample 0 (mode 'k' from start or reset: the states are fresh already)
+        if on and not self.result.switch_on and self._init and self.q_gain == 0.0 and self.k:
+            if self._init >= 2:
+                if self._init == 2:  # k_reset: K from zero state (H keeps its state)
+                    v[self._skoq] = 0.0
+                else:  # bumpless: observer at the measurement, Q from zero: f = q = 0
+                    v[self._sq] = 0.0
+                    np.multiply(self._xo_seed, v[self._iy], out=v[self._so])
                 np.dot(self._Cout, v, out=out)
                 f = float(out[0])
                 q = float(out[2])

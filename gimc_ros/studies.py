@@ -27,10 +27,11 @@ STRATEGIES = {
     "latched, Q running, ramp 0.1 s": dict(rule="latched", ramp_s=0.1, switch_init="running"),
     "latched, Q reset, ramp 0.1 s": dict(rule="latched", ramp_s=0.1, switch_init="q_reset"),
     "latched, K reset, ramp 0.1 s": dict(rule="latched", ramp_s=0.1, switch_init="k_reset"),
-    "latched, K reset, hard (default)": dict(rule="latched", ramp_s=0.0, switch_init="k_reset"),
-    "backoff, K reset, hard": dict(rule="backoff", ramp_s=0.0, switch_init="k_reset"),
+    "latched, K reset, hard": dict(rule="latched", ramp_s=0.0, switch_init="k_reset"),
+    "latched, bumpless, hard (default)": dict(rule="latched", ramp_s=0.0, switch_init="bumpless"),
+    "backoff, bumpless, hard": dict(rule="backoff", ramp_s=0.0, switch_init="bumpless"),
 }
-DEFAULT_STRATEGY = "latched, K reset, hard (default)"
+DEFAULT_STRATEGY = "latched, bumpless, hard (default)"
 HARD_STRATEGY = "paper: memoryless, hard"
 
 

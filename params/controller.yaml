@@ -10,8 +10,9 @@ controller:
     mode: auto            # 'auto' (the detector switch decides), 'k0' (K0 only), 'k' (q always on: K)
     reference_m: 0.0      # [-2e-3, 3e-3] m  set-point as an offset from X = 5 mm, positive = bigger gap
     rule: latched         # switch rule: memoryless (the paper's), latched, hysteresis, backoff
-    switch_init: k_reset  # at switch-on: k_reset (zero K0's, observer's, Q's states: K from zero state),
-                          #   q_reset (zero Q's only), running (nothing: the paper's structure)
+    switch_init: bumpless # at switch-on: bumpless (zero Q's states, observer re-seeded at the
+                          #   measurement: f = q = 0), k_reset (zero K0's, observer's, Q's: K from
+                          #   zero state), q_reset (zero Q's only), running (the paper's structure)
     ramp_s: 0.0           # [0, 10] s  time for q's gain to move between 0 and 1 on a switch
     # --- read-only ---------------------------------------------------------------------------
     stale_after_s: 0.01         # [0.002, 0.5] s  no measurement this long: noticed, ERROR at once

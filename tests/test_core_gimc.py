@@ -75,7 +75,8 @@ def test_step_itself_is_K_or_K0_in_the_time_domain(design, mode, which):
     assert err <= 1e-9 * umax
 
 
-@pytest.mark.parametrize("switch_init,equals_fresh_k", [("k_reset", True), ("q_reset", False), ("running", False)])
+@pytest.mark.parametrize("switch_init,equals_fresh_k",
+                         [("k_reset", True), ("bumpless", False), ("q_reset", False), ("running", False)])
 def test_k_reset_switch_on_is_k_from_zero_state(design, switch_init, equals_fresh_k):
     """After 600 samples of K0 on an arbitrary y sequence, the switch goes on (hard). With
     'k_reset' the step's u from that sample on equals K started from zero state at that sample,
@@ -102,9 +103,52 @@ def test_k_reset_switch_on_is_k_from_zero_state(design, switch_init, equals_fres
     assert (err <= 1e-9 * umax) == equals_fresh_k, (switch_init, err, umax)
 
 
+def test_bumpless_switch_on_keeps_the_command_continuous(design):
+    """'bumpless': at the switch-on sample f = q = 0, so the command equals K0's (a stepper held
+    on K0 next to it, same measurements); from the next sample on, q acts."""
+    y = 5e-6 * np.random.default_rng(7).standard_normal(900)
+    X = design.params.gap_op_m
+    a = GimcStepper(design, 1.0, mode="k0")  # switch_init default: bumpless
+    b = GimcStepper(design, 1.0, mode="k0")
+    for yk in y[:600]:
+        a.step(X + yk, 1e-4)
+        b.step(X + yk, 1e-4)
+    a.mode = "auto"
+    a.switch.threshold = 1e-12
+    ra = a.step(X + y[600], 1e-4)
+    rb = b.step(X + y[600], 1e-4)
+    assert ra.switch_on and not rb.switch_on
+    assert ra.residual_f == 0.0 and ra.current_A == pytest.approx(rb.current_A, abs=1e-15)
+    diffs = [abs(a.step(X + yk, 1e-4).current_A - b.step(X + yk, 1e-4).current_A) for yk in y[601:]]
+    assert max(diffs) > 1e-4  # q acts after the switch
+
+
+def test_switch_ons_allocate_nothing(design):
+    """The switch-on branches too: toggling k0/k every sample re-initialises at every switch-on."""
+    X = design.params.gap_op_m
+    modes = ["k" if i % 2 else "k0" for i in range(3000)]
+    for init in ("bumpless", "k_reset", "q_reset"):
+        st = GimcStepper(design, 1.0, mode="k0", switch_init=init)
+        gaps = (X + 2e-6 * np.random.default_rng(1).standard_normal(3000)).tolist()
+        for m, g in zip(modes[:1000], gaps[:1000]):
+            st.mode = m
+            st.step(g, 0.0)
+        hot = list(zip(modes[1000:], gaps[1000:]))
+        tracemalloc.start()
+        base = tracemalloc.get_traced_memory()[0]
+        tracemalloc.reset_peak()
+        for m, g in hot:
+            st.mode = m
+            st.step(g, 0.0)
+        cur, peak = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        assert st.q_gain == 1.0 or st.q_gain == 0.0
+        assert cur - base < 512 and peak - base < 2048, (init, cur - base, peak - base)
+
+
 def test_switch_init_is_validated(design):
     st = GimcStepper(design, 1.0)
-    assert st.switch_init == "k_reset"
+    assert st.switch_init == "bumpless"
     st.switch_init = "running"
     assert st.switch_init == "running"
     with pytest.raises(ValueError, match="switch_init 'fresh'"):

@@ -7,7 +7,7 @@ import pytest
 
 from gimc_ros.cli import main
 from gimc_ros.design import GimcDesign, load_latency_budget, load_threshold
-from gimc_ros.scenarios import SCENARIOS, metrics, simulate
+from gimc_ros.scenarios import SCENARIOS, Scenario, metrics, simulate
 
 
 @pytest.fixture(scope="module")
@@ -77,3 +77,18 @@ def test_readme_states_the_latency_budget():
     text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     found = re.search(r"latency budget[^\n]*?([0-9.]+) ms", text, re.I)
     assert found and float(found.group(1)) == pytest.approx(load_latency_budget() * 1e3)
+
+
+def test_bumpless_switch_keeps_the_holding_current_at_a_set_point_off_x():
+    """The demo's case: 1 mm step, then the 1.5 ms delay. 'k_reset' (K from zero state) has to
+    rebuild the current that holds the ball at 6 mm; 'bumpless' keeps K0's integrator."""
+    from gimc_ros.studies import _after_fault
+
+    d, thr = GimcDesign.build(), load_threshold()
+    sc = Scenario("demo", "step, then delay", 4.0, 0.2, [(0.7, "delay_s", 1.5e-3)], 0.7)
+    peak = {}
+    for init in ("bumpless", "k_reset"):
+        tr = simulate(d, "GIMC_detector", sc, thr, latency_s=0.0003, switch_init=init)
+        assert metrics(tr, sc)["levitated"]
+        peak[init] = _after_fault(tr, 0.7)["peak_abs_deviation_m"]
+    assert peak["bumpless"] < 0.8 * peak["k_reset"], peak

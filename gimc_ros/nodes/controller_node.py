@@ -29,7 +29,7 @@ Parameters (validated; a refusal names the value and the allowed range): ``thres
 (0, 1e-2] m (default: the calibrated J_th, :func:`gimc_ros.design.load_threshold`), ``mode``
 'auto'|'k0'|'k', ``reference_m`` [-2e-3, 3e-3] m (set-point as an offset from X = 5 mm,
 positive = bigger gap), ``rule`` (switch rule, :data:`gimc_ros.detector.SWITCH_RULES`),
-``ramp_s`` [0, 10] s, ``switch_init`` 'k_reset'|'q_reset'|'running'; read-only
+``ramp_s`` [0, 10] s, ``switch_init`` 'bumpless'|'k_reset'|'q_reset'|'running'; read-only
 ``stale_after_s`` [0.002, 0.5] s and ``lost_peer_timeout_s`` [0.002, 1] s (no measurement this
 long: stale, reported; then lost peer, coil off; stale must be the shorter), ``rt_priority``,
 ``diagnostics_period_s``. Service ``~/reset`` (std_srvs/Trigger)
@@ -66,9 +66,10 @@ def controller_specs(threshold: float) -> list[ParamSpec]:
                   "gap): 0.001 commands the 1 mm step", lo=-2e-3, hi=3e-3, unit="m"),
         ParamSpec("rule", "latched", "switch rule: memoryless (paper), latched, hysteresis, backoff; changing "
                   "it re-arms the switch", "str", choices=SWITCH_RULES),
-        ParamSpec("switch_init", "k_reset", "what a switch-on does to the states: 'k_reset' (zero "
-                  "K0's, the observer's and Q's states: K from zero state), 'q_reset' (zero Q's), "
-                  "'running' (nothing, the paper's structure)", "str", choices=SWITCH_INITS),
+        ParamSpec("switch_init", "bumpless", "what a switch-on does to the states: 'bumpless' (zero "
+                  "Q's, observer re-seeded at the measurement: f = q = 0, the command continuous), "
+                  "'k_reset' (zero K0's, the observer's and Q's: K from zero state), 'q_reset' (zero "
+                  "Q's), 'running' (nothing, the paper's structure)", "str", choices=SWITCH_INITS),
         ParamSpec("ramp_s", 0.0, "time over which q's gain moves between 0 and 1 on a switch",
                   lo=0.0, hi=10.0, unit="s"),
         ParamSpec("rt_priority", 0, "SCHED_FIFO priority of the executor thread (0: normal "
