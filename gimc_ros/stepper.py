@@ -89,7 +89,8 @@ class GimcStepper:
     re-initialised only at a switch-on from g = 0 (a rule that switches back and forth, e.g.
     memoryless, re-initialises at each full switch-on). ``arm_after_s``: the detector ignores
     |r| for this long after start or reset (measured: start-up transients of the live service
-    otherwise latch the switch before any fault).  The paper's hard switch is ``rule='memoryless', ramp_s=0, switch_init='running'``.
+    otherwise latch the switch before any fault). The paper's hard switch is
+    ``rule='memoryless', ramp_s=0, switch_init='running'``.
 
     ``step(gap_m, reference_m)``: ``gap_m`` is the measured absolute gap (m); ``reference_m`` the
     set-point as an offset from the operating gap X (m, positive = lower). Returns a

@@ -135,6 +135,7 @@ class ControllerNode(ValidatedNode):
         self.stale_ns = int(stale_s * 1e9)
         self.lost_timeout_ns = int(lost_s * 1e9)
         self.stale = False
+        self._report_back = False
         self.stale_events = 0
         self.lost = False
         self.lost_events = 0
@@ -207,6 +208,9 @@ class ControllerNode(ValidatedNode):
             self.plant_lockstep = '"lockstep"' in msg.data
 
     def _watchdog(self) -> None:
+        if self._report_back:  # measurements returned after a stale period: OK again at once
+            self._report_back = False
+            self._publish_diagnostics(event=True)
         if self.lost or not self._last_rx_mono or self.plant_lockstep:
             return
         quiet = time.monotonic_ns() - self._last_rx_mono
@@ -245,7 +249,7 @@ class ControllerNode(ValidatedNode):
             self.stale = False  # a gap shorter than the lost-peer timeout: the loop just goes on
             if self.lost:
                 self._recover()
-            self._publish_diagnostics(event=True)  # once per outage: OK again at once
+            self._report_back = True  # the watchdog publishes the status, off the hot path
         st = msg.header.stamp
         sns = st.sec * 1_000_000_000 + st.nanosec
         res = self.stepper.step(msg.range, self.reference_m)
