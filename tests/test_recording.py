@@ -96,3 +96,24 @@ def test_record_30s_run_every_published_sample_in_the_bag(nodes, ros_domain, tmp
     assert bag.counts[bag.topic("/diagnostics")] >= 2 * RUN_S * 0.8  # two nodes at 1 Hz
     assert math.isclose((bag.log_ns[bag.topic("gap")][-1] - bag.log_ns[bag.topic("gap")][0]) * 1e-9,
                         RUN_S, abs_tol=1.0)
+
+
+def test_recorder_refuses_bad_arguments_clearly(ros_domain, tmp_path):
+    import subprocess
+    import sys
+
+    from conftest import ROOT, node_env
+
+    def run(*args):
+        return subprocess.run([sys.executable, "-m", "gimc_ros.nodes.recorder_node", *args], cwd=ROOT,
+                              env=node_env(ros_domain), capture_output=True, text=True, timeout=60)
+
+    r = run("--out", str(tmp_path / "a"), "--topics", "gap,bogus")
+    assert r.returncode == 2 and "'bogus'" in r.stderr and "coil_current" in r.stderr, r.stderr
+    r = run("--out", str(tmp_path / "a"), "--depth", "0")
+    assert r.returncode == 2 and "--depth 0" in r.stderr and "[1, 1000000]" in r.stderr, r.stderr
+    assert not (tmp_path / "a").exists()  # nothing created
+    (tmp_path / "b").mkdir()
+    r = run("--out", str(tmp_path / "b"))
+    assert r.returncode == 2 and "exists" in r.stderr and "never overwritten" in r.stderr, r.stderr
+    assert list((tmp_path / "b").iterdir()) == []
