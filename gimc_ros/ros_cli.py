@@ -20,18 +20,18 @@ import threading
 import time
 from pathlib import Path
 
+def _topics() -> dict:
+    from gimc_ros.recording import RECORD_TOPICS  # the one table of the service's topics
+
+    out = {}
+    for name, (msgtype, kind) in RECORD_TOPICS.items():
+        pkg, _, typ = msgtype.split("/")
+        out[name] = (f"{pkg}.msg", typ, kind)
+    return out
+
+
 # topic -> (package.msg module, type name, qos key)
-TOPICS = {
-    "gap": ("sensor_msgs.msg", "Range", "sensor"),
-    "coil_current": ("sensor_msgs.msg", "JointState", "sensor"),
-    "true_state": ("sensor_msgs.msg", "JointState", "sensor"),
-    "events": ("std_msgs.msg", "String", "latched"),
-    "residual": ("std_msgs.msg", "Float64", "sensor"),
-    "residual_f": ("std_msgs.msg", "Float64", "sensor"),
-    "switch_state": ("std_msgs.msg", "Bool", "sensor"),
-    "active_controller": ("std_msgs.msg", "String", "latched"),
-    "/diagnostics": ("diagnostic_msgs.msg", "DiagnosticArray", "diag"),
-}
+TOPICS = _topics()
 
 
 def ros_env(domain: int | None = None, base: dict | None = None) -> dict:

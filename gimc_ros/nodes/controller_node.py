@@ -102,8 +102,7 @@ class ControllerNode(ValidatedNode):
         self.add_post_set_parameters_callback(self._post_set)
 
         # statistics (hot path writes, timer reads: same executor thread, no lock needed)
-        self.received = 0
-        self.published = 0  # measurements answered (the four topics, one message each)
+        self.received = 0  # measurements received = answered (the four topics, one message each)
         self.missed = 0
         self.out_of_order = 0
         self.switches = 0
@@ -266,7 +265,6 @@ class ControllerNode(ValidatedNode):
         on = res.switch_on
         self._sw.data = on
         self.pub_sw.publish(self._sw)
-        self.published += 1  # coil_current, residual, residual_f, switch_state: one of each
         if on != self._switch_on:
             self._switch_on = on
             self.switches += 1
@@ -309,7 +307,7 @@ class ControllerNode(ValidatedNode):
         return {
             "rate_hz": n_new / dt if dt > 0 else 0.0,
             "received": self.received,
-            "published": self.published,
+            "published": self.received,
             "missed_samples": self.missed,
             "out_of_order": self.out_of_order,
             "bad_measurements": st.bad_measurements,
@@ -330,7 +328,7 @@ class ControllerNode(ValidatedNode):
         return {"step_ns": self.probe_step.tolist() if self.probe_step else [],
                 "rx_latency_ns": self.probe_rx.tolist() if self.probe_rx else [],
                 "answered": self.received, "missed_samples": self.missed,
-                "published": self.published, "safe_commands": self.lost_events,
+                "published": self.received, "safe_commands": self.lost_events,
                 "bad_measurements": self.stepper.bad_measurements}
 
     def _publish_diagnostics(self, event: bool = False) -> None:

@@ -163,7 +163,6 @@ class PlantSimNode(ValidatedNode):
 
         # counters and rings (written under the lock, read by the diagnostics timer)
         self.published = 0
-        self.published_true_state = 0
         self.commands = 0
         self.answered = 0  # distinct samples answered by a command echoing their stamp
         self.unmatched = 0  # commands whose stamp matches no recent sample
@@ -400,7 +399,6 @@ class PlantSimNode(ValidatedNode):
                 state_msg.velocity[0] = vel
                 state_msg.effort[0] = cur
                 pub_state.publish(state_msg)
-                self.published_true_state += 1
             if lockstep:
                 with self._lock:
                     if not self._flags[k % RING]:
@@ -421,7 +419,8 @@ class PlantSimNode(ValidatedNode):
         """The whole run's probes, for ``--stats-out`` (gimc bench)."""
         with self._lock:
             return {"published": self.published, "expected": self._k + 1,
-                    "published_true_state": self.published_true_state,
+                    # samples 0, N, 2N, ... of the published ones
+                    "published_true_state": -(-self.published // self.true_state_every),
                     "tick_lateness_ns": self.probe_late.tolist() if self.probe_late else [],
                     "latency_ns": self.probe_lat.a[: self._k + 1].tolist() if self.probe_lat else [],
                     "gap_m": self.sim.gap_m, "contact": self.sim.contact,

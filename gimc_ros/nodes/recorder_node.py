@@ -18,34 +18,26 @@ records a 30 s run at 1 kHz and checks every published sample against the bag.
 from __future__ import annotations
 
 import argparse
+import copy
 import os
 import sys
 import time
 
 import rclpy
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import QoSProfile
 
 from gimc_ros.recording import RECORD_TOPICS, BagWriter
+from gimc_ros.ros_cli import qos_for, topic_type
 
 from .common import EXECUTORS, init_rclpy, make_executor, spin_until_shutdown, write_stats
 
 
 def _qos(kind: str, depth: int) -> QoSProfile:
-    if kind == "sensor":
-        return QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST,
-                          depth=depth, durability=DurabilityPolicy.VOLATILE)
-    if kind == "latched":
-        return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
-                          depth=100, durability=DurabilityPolicy.TRANSIENT_LOCAL)
-    return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST, depth=100)
-
-
-def _import_type(msgtype: str):
-    import importlib
-
-    pkg, _, name = msgtype.split("/")
-    return getattr(importlib.import_module(f"{pkg}.msg"), name)
+    """The nodes' own profile for the topic (so they match), with a deeper history."""
+    q = copy.copy(qos_for(kind))
+    q.depth = depth if kind == "sensor" else 100
+    return q
 
 
 class RecorderNode(Node):
@@ -59,7 +51,7 @@ class RecorderNode(Node):
             full = self.resolve_topic_name(name)  # namespace and remaps applied
             conn = self.writer.add(full, msgtype)
             self.counts[full] = 0
-            self._subs[full] = self.create_subscription(_import_type(msgtype), name, self._make_cb(conn, full),
+            self._subs[full] = self.create_subscription(topic_type(name)[1], name, self._make_cb(conn, full),
                                                         _qos(kind, depth), raw=True)
         self.get_logger().info(f"recording {', '.join(self.counts)} to {out}")
         # log each topic once its first publisher is matched (endpoint matching, not the graph):
