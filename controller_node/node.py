@@ -45,45 +45,19 @@ from sensor_msgs.msg import JointState, Range
 from std_msgs.msg import Bool, Float64, String
 from std_srvs.srv import Trigger
 
-from gimc_ros.design import GimcDesign, load_threshold
-from gimc_ros.detector import SWITCH_RULES
-from gimc_ros.stepper import MODES, SWITCH_INITS, GimcStepper
+from gimc_ros.control.design import GimcDesign, load_threshold
+from gimc_ros.control.plant import TS_S
+from gimc_ros.control.stepper import GimcStepper
+from gimc_ros.ros.params import ValidatedNode
+from gimc_ros.ros.process import RunProbe, init_rclpy, parse_node_args, serve
+from gimc_ros.ros.qos import DIAG_QOS, EVENTS_QOS, LOOP_READER_QOS, SENSOR_QOS, STATE_QOS
+from gimc_ros.ros.specs import controller_specs
+from gimc_ros.sim.realtime import percentiles_us
 
-from .common import (DIAG_QOS, LATCHED_QOS, LOOP_READER_QOS, SENSOR_QOS, TS_NS, ParamSpec,
-                     RunProbe, ValidatedNode, init_rclpy, parse_node_args, percentiles_us, serve)
+TS_NS = int(round(TS_S * 1e9))
 
 RING = 4096
 MISSED_GAP_NS = TS_NS * 3 // 2
-
-
-def controller_specs(threshold: float) -> list[ParamSpec]:
-    return [
-        ParamSpec("threshold", threshold, "detector threshold J_th on |r| (m); default: the "
-                  "calibrated value stored with the controllers", lo=0.0, hi=1e-2, lo_open=True, unit="m"),
-        ParamSpec("mode", "auto", "'auto': the detector switch decides; 'k0': q never applied; "
-                  "'k': q always applied (plain GIMC, y -> u map K)", "str", choices=MODES),
-        ParamSpec("reference_m", 0.0, "gap set-point as an offset from X = 5 mm (positive = bigger "
-                  "gap): 0.001 commands the 1 mm step", lo=-2e-3, hi=3e-3, unit="m"),
-        ParamSpec("rule", "latched", "switch rule: memoryless (paper), latched, hysteresis, backoff; changing "
-                  "it re-arms the switch", "str", choices=SWITCH_RULES),
-        ParamSpec("switch_init", "bumpless", "what a switch-on does to the states: 'bumpless' (zero "
-                  "Q's, observer re-seeded at the measurement: f = q = 0, the command continuous), "
-                  "'k_reset' (zero K0's, the observer's and Q's: K from zero state), 'q_reset' (zero "
-                  "Q's), 'running' (nothing, the paper's structure)", "str", choices=SWITCH_INITS),
-        ParamSpec("ramp_s", 0.0, "time over which q's gain moves between 0 and 1 on a switch",
-                  lo=0.0, hi=10.0, unit="s"),
-        ParamSpec("rt_priority", 0, "SCHED_FIFO priority of the executor thread (0: normal "
-                  "scheduling)", "int", lo=0, hi=99, read_only=True),
-        ParamSpec("stale_after_s", 0.01, "no measurement for this long = measurements stale: "
-                  "noticed (counted, logged, ERROR on /diagnostics at once); the plant keeps the last "
-                  "command; must be below lost_peer_timeout_s", lo=0.002, hi=0.5, unit="s",
-                  read_only=True),
-        ParamSpec("lost_peer_timeout_s", 0.25, "no measurement for this long = lost peer: coil off "
-                  "(the safe state), ERROR on /diagnostics, states re-initialised when measurements "
-                  "return", lo=0.002, hi=1.0, unit="s", read_only=True),
-        ParamSpec("diagnostics_period_s", 1.0, "period of /diagnostics", lo=0.1, hi=60.0, unit="s",
-                  read_only=True),
-    ]
 
 
 class ControllerNode(ValidatedNode):
@@ -121,7 +95,7 @@ class ControllerNode(ValidatedNode):
         self.pub_r = self.create_publisher(Float64, "residual", SENSOR_QOS)
         self.pub_f = self.create_publisher(Float64, "residual_f", SENSOR_QOS)
         self.pub_sw = self.create_publisher(Bool, "switch_state", SENSOR_QOS)
-        self.pub_active = self.create_publisher(String, "active_controller", LATCHED_QOS)
+        self.pub_active = self.create_publisher(String, "active_controller", STATE_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", DIAG_QOS)
         self.create_subscription(Range, "gap", self._on_gap, LOOP_READER_QOS)
         self.create_service(Trigger, "~/reset", self._on_reset)
@@ -141,7 +115,7 @@ class ControllerNode(ValidatedNode):
         self._last_rx_mono = 0
         self.create_timer(stale_s / 2, self._watchdog)
         self.plant_lockstep = False
-        self.create_subscription(String, "events", self._on_plant_event, LATCHED_QOS)
+        self.create_subscription(String, "events", self._on_plant_event, EVENTS_QOS)
         off = JointState()
         off.name = ["coil"]
         off.effort = [float(self.design.params.current_min_A)]
@@ -373,6 +347,3 @@ def main(argv=None) -> int:
         return 2
     return serve(node, ours, stop, node.get_parameter("rt_priority").value, probes=node.probes)
 
-
-if __name__ == "__main__":
-    raise SystemExit(main())

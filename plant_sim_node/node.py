@@ -70,12 +70,15 @@ from sensor_msgs.msg import JointState, Range
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
-from gimc_ros.plant import NOMINAL
-from gimc_ros.simulator import MaglevSimulator, SimConfig
+from gimc_ros.control.plant import NOMINAL, TS_S
+from gimc_ros.ros.params import ValidatedNode
+from gimc_ros.ros.process import RunProbe, init_rclpy, node_log, parse_node_args, serve
+from gimc_ros.ros.qos import DIAG_QOS, EVENTS_QOS, LOOP_READER_QOS, SENSOR_QOS
+from gimc_ros.ros.specs import plant_specs
+from gimc_ros.sim.realtime import DeadlineSleeper, percentiles_us, tune_thread_for_latency
+from gimc_ros.sim.simulator import MaglevSimulator, SimConfig
 
-from .common import (DIAG_QOS, LATCHED_QOS, LOOP_READER_QOS, SENSOR_QOS, TS_NS, ParamSpec, RunProbe,
-                     ValidatedNode, init_rclpy, parse_node_args, percentiles_us, serve,
-                     sleep_until_ns, stamp_ns, tune_thread_for_latency)
+TS_NS = int(round(TS_S * 1e9))
 
 RING = 4096  # samples of history kept for answered-flags and latency statistics
 #: the loop sleeps (clock_nanosleep, absolute, GIL released) until ADVANCE_LEAD_NS before a
@@ -87,45 +90,6 @@ ADVANCE_LEAD_NS = 50_000
 STALL_NS = 5_000_000
 RUNTIME = ("mass_kg", "delay_s", "noise_std_m", "force_disturbance_N", "sensor_gain", "sensor_bias_m",
            "coil_gain")
-
-
-def plant_specs() -> list[ParamSpec]:
-    p = NOMINAL
-    return [
-        ParamSpec("timing", "realtime", "'realtime': 1 kHz on the wall clock; 'lockstep': sample k+1 "
-                  "only once the command for sample k arrived (or lockstep_timeout_s)", "str",
-                  choices=("realtime", "lockstep"), read_only=True),
-        ParamSpec("rate_hz", 1000.0, "sample rate of the loop; the simulator still advances one 1 ms "
-                  "sample per tick, so other rates are for timing benchmarks only (gimc bench --sweep)",
-                  lo=100.0, hi=20000.0, unit="Hz", read_only=True),
-        ParamSpec("lockstep_timeout_s", 0.1, "lockstep: how long to wait for the command of a sample "
-                  "before advancing anyway (counted)", lo=0.001, hi=10.0, unit="s", read_only=True),
-        ParamSpec("lockstep_latency_s", 0.0002, "lockstep: the simulated controller+transport latency "
-                  "of every command", lo=0.0, hi=0.01, unit="s"),
-        ParamSpec("seed", 0, "sensor-noise generator seed", "int", lo=0, hi=2**31 - 1, read_only=True),
-        ParamSpec("true_state_every", 1, "publish true_state every N samples", "int", lo=1, hi=1000,
-                  read_only=True),
-        ParamSpec("wait_for_controller", True, "hold sample 0 until gap has wait_for_subscribers "
-                  "subscribers and coil_current a publisher", "bool", read_only=True),
-        ParamSpec("wait_for_subscribers", 1, "with wait_for_controller: the gap subscribers to wait "
-                  "for (2 = the controller and a recorder, so the bag has sample 0)", "int", lo=1,
-                  hi=100, read_only=True),
-        ParamSpec("rt_priority", 0, "SCHED_FIFO priority of the 1 kHz loop thread (0: normal "
-                  "scheduling)", "int", lo=0, hi=99, read_only=True),
-        ParamSpec("mass_kg", p.mass_kg, "ball mass (nominal 0.357 kg; Table II: 0.197 kg)",
-                  lo=0.05, hi=2.0, unit="kg"),
-        ParamSpec("delay_s", 0.0, "injected actuator/communication delay added to every command "
-                  "(0.1 ms resolution)", lo=0.0, hi=0.01, unit="s"),
-        ParamSpec("noise_std_m", 2e-6, "gap sensor white noise, standard deviation", lo=0.0, hi=1e-4,
-                  unit="m"),
-        ParamSpec("force_disturbance_N", 0.0, "constant external force on the ball, positive pushes "
-                  "it down (away from the magnet)", lo=-5.0, hi=5.0, unit="N"),
-        ParamSpec("sensor_gain", 1.0, "gap sensor gain fault: measured = gain x gap + bias + noise",
-                  lo=0.5, hi=1.5),
-        ParamSpec("sensor_bias_m", 0.0, "gap sensor bias fault", lo=-2e-3, hi=2e-3, unit="m"),
-        ParamSpec("coil_gain", 1.0, "actuator gain: scales k of (9); 0.7 = a coil 30 % weaker",
-                  lo=0.3, hi=1.5),
-    ]
 
 
 class PlantSimNode(ValidatedNode):
@@ -185,7 +149,7 @@ class PlantSimNode(ValidatedNode):
 
         self.pub_gap = self.create_publisher(Range, "gap", SENSOR_QOS)
         self.pub_state = self.create_publisher(JointState, "true_state", SENSOR_QOS)
-        self.pub_events = self.create_publisher(String, "events", LATCHED_QOS)
+        self.pub_events = self.create_publisher(String, "events", EVENTS_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", DIAG_QOS)
         self.sub_cmd = self.create_subscription(JointState, "coil_current", self._on_command, LOOP_READER_QOS)
         self.create_service(Trigger, "~/reset", self._on_reset)
@@ -253,7 +217,7 @@ class PlantSimNode(ValidatedNode):
                 return
             self.commands += 1
             P = self.period_ns
-            j = (stamp_ns(msg.header.stamp) - self._t0_wall + P // 2) // P
+            j = (msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec - self._t0_wall + P // 2) // P
             k = self._k
             if not (0 <= k - j < RING):
                 # answers no recent sample (e.g. the controller's coil-off on a lost peer): in
@@ -306,7 +270,8 @@ class PlantSimNode(ValidatedNode):
             raise
 
     def _run(self) -> None:
-        tune_thread_for_latency(self.rt_priority, self.get_logger())
+        tune_thread_for_latency(self.rt_priority, node_log(self))
+        sleep_until_ns = DeadlineSleeper().sleep_until_ns
         if self.wait_for_controller:
             self._wait_for_peers()
         sim = self.sim
@@ -497,6 +462,3 @@ def main(argv=None) -> int:
     # the executor thread (commands in) gets the same treatment as the loop thread
     return serve(node, ours, stop, node.rt_priority, probes=node.probes, on_stop=node.stop)
 
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -68,9 +68,9 @@ class NodeProcs:
         self.procs: list[tuple[str, subprocess.Popen, Path]] = []
 
     def start(self, which: str, *ros_args: str, executor: str = "events", node_args=()) -> subprocess.Popen:
-        module = {"plant": "gimc_ros.nodes.plant_sim_node",
-                  "controller": "gimc_ros.nodes.controller_node",
-                  "recorder": "gimc_ros.nodes.recorder_node"}[which]
+        module = {"plant": "plant_sim_node",
+                  "controller": "controller_node",
+                  "recorder": "gimc_ros.ros.recorder"}[which]
         log = self.logdir / f"{which}.log"
         cmd = [sys.executable, "-m", module, "--executor", executor, *node_args]
         if ros_args:
@@ -160,7 +160,7 @@ class Probe:
             self.active.append((self.states[-1][0] if self.states else -1.0, m.data))
 
     def _diag(self, m):
-        from gimc_ros.ros_cli import diag_values
+        from gimc_ros.ros.session import diag_values
 
         for st in m.status:
             name = st.name.split(":")[0]
@@ -190,7 +190,7 @@ class Probe:
 
 @pytest.fixture
 def probe(ros_domain):
-    from gimc_ros.ros_cli import RosSession
+    from gimc_ros.ros.session import RosSession
 
     s = RosSession("pytest_probe", domain=ros_domain)
     p = Probe(s)

@@ -32,7 +32,7 @@ def _copy_source(dst: Path) -> Path:
     src = dst / "src" / PKG
     src.mkdir(parents=True)
     ign = shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info", "build")
-    for name in ("gimc_ros", "params", "resource"):
+    for name in ("gimc_ros", "plant_sim_node", "controller_node", "params", "resource"):
         shutil.copytree(ROOT / name, src / name, ignore=ign)
     for name in ("pyproject.toml", "setup.py", "setup.cfg", "package.xml", "README.md"):
         shutil.copy2(ROOT / name, src / name)
@@ -109,8 +109,8 @@ def test_ament_layout_in_a_fresh_prefix(ament_prefix):
     for y in ("plant_sim.yaml", "controller.yaml"):
         assert (prefix / "share" / PKG / "params" / y).is_file()
     site = prefix / "lib" / PY / "site-packages"
-    assert (site / PKG / "nodes" / "plant_sim_node.py").is_file()
-    assert (site / PKG / "data" / "controllers.npz").is_file()
+    assert (site / "plant_sim_node" / "node.py").is_file()
+    assert (site / PKG / "control" / "data" / "controllers.npz").is_file()
     for n in NODES:
         exe = prefix / "lib" / PKG / n
         assert exe.is_file() and os.access(exe, os.X_OK), exe
@@ -155,6 +155,6 @@ def test_pip_install_still_gives_console_scripts(tmp_path):
         assert exe.is_file() and os.access(exe, os.X_OK), f"pip did not install {exe}"
         assert exe.read_text().splitlines()[0].startswith(f"#!{venv}")
     site = venv / "lib" / PY / "site-packages"
-    assert (site / PKG / "nodes" / "controller_node.py").is_file()
-    assert (site / PKG / "data" / "controllers.npz").is_file()
+    assert (site / "controller_node" / "node.py").is_file()
+    assert (site / PKG / "control" / "data" / "controllers.npz").is_file()
     assert (venv / "share/ament_index/resource_index/packages" / PKG).is_file()

@@ -5,9 +5,9 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from gimc_ros.design import GimcDesign, load_threshold
-from gimc_ros.detector import Switch
-from gimc_ros.stepper import GimcStepper
+from gimc_ros.control.design import GimcDesign, load_threshold
+from gimc_ros.control.detector import Switch
+from gimc_ros.control.stepper import GimcStepper
 
 W = np.logspace(-1, np.log10(np.pi * 1000 * 0.99), 600)
 #: L_k = 0 (the default: K0 is stable) and a placed L_k, so (18) is exercised with V~ != I
@@ -245,7 +245,7 @@ def test_ramp_moves_q_gain_gradually():
 def test_recovers_after_saturation(gap0_m, mode):
     """Ball dropped on its support (15 mm), far below (8 mm) or near the magnet (1 mm), coil off:
     the controller saturates the driver, then levitates the ball at X without windup."""
-    from gimc_ros.simulator import MaglevSimulator, SimConfig
+    from gimc_ros.sim.simulator import MaglevSimulator, SimConfig
 
     d = GimcDesign.build()
     sim = MaglevSimulator(SimConfig(seed=1), gap_m=gap0_m)

@@ -4,8 +4,8 @@ import math
 import numpy as np
 import pytest
 
-from gimc_ros.plant import G_M_S2, NOMINAL, linear_coefficients, linear_model
-from gimc_ros.simulator import H_S, SUBSTEPS, MaglevSimulator, SimConfig
+from gimc_ros.control.plant import G_M_S2, NOMINAL, linear_coefficients, linear_model
+from gimc_ros.sim.simulator import H_S, SUBSTEPS, MaglevSimulator, SimConfig
 
 
 def test_equilibrium_current_balances_gravity():

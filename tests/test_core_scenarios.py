@@ -5,9 +5,10 @@ from pathlib import Path
 
 import pytest
 
-from gimc_ros.cli import main
-from gimc_ros.design import GimcDesign, load_latency_budget, load_threshold
-from gimc_ros.scenarios import SCENARIOS, Scenario, metrics, simulate
+from gimc_ros.cli.main import main
+from gimc_ros.control.design import GimcDesign, load_latency_budget, load_threshold
+from gimc_ros.experiments.scenarios import SCENARIOS
+from gimc_ros.sim.closedloop import Scenario, metrics, simulate
 
 
 @pytest.fixture(scope="module")
@@ -82,7 +83,7 @@ def test_readme_states_the_latency_budget():
 def test_bumpless_switch_keeps_the_holding_current_at_a_set_point_off_x():
     """The demo's case: 1 mm step, then the 1.5 ms delay. 'k_reset' (K from zero state) has to
     rebuild the current that holds the ball at 6 mm; 'bumpless' keeps K0's integrator."""
-    from gimc_ros.studies import _after_fault
+    from gimc_ros.experiments.studies import _after_fault
 
     d, thr = GimcDesign.build(), load_threshold()
     sc = Scenario("demo", "step, then delay", 4.0, 0.2, [(0.7, "delay_s", 1.5e-3)], 0.7)

@@ -4,11 +4,12 @@ import csv
 import numpy as np
 import pytest
 
-from gimc_ros.cli import main
-from gimc_ros.design import GimcDesign, load_threshold
-from gimc_ros.studies import (DEFAULT_STRATEGY, HARD_STRATEGY, calibration_study, fault_study,
+from gimc_ros.cli.main import main
+from gimc_ros.control.design import GimcDesign, load_threshold
+from gimc_ros.experiments.studies import (DEFAULT_STRATEGY, HARD_STRATEGY, calibration_study, fault_study,
                               sweep_study, switching_study, threshold_from_recording)
-from gimc_ros.scenarios import SCENARIOS, simulate
+from gimc_ros.experiments.scenarios import SCENARIOS
+from gimc_ros.sim.closedloop import simulate
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +38,7 @@ def test_no_chattering(switching):
 
 
 def test_backoff_rule_returns_to_k0_when_a_mass_fault_clears(design):
-    from gimc_ros.scenarios import Scenario, metrics
+    from gimc_ros.sim.closedloop import Scenario, metrics
 
     sc = Scenario("clear", "", 6.0, None, [(0.5, "mass_kg", 0.25), (3.0, "mass_kg", 0.357)], 0.5)
     tr = simulate(design, "GIMC_detector", sc, load_threshold(), rule="backoff")

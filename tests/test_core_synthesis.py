@@ -2,10 +2,10 @@
 import numpy as np
 import pytest
 
-from gimc_ros.calibration import calibrate
-from gimc_ros.design import (GimcDesign, _closed_loop_a, discretize_controller, discretize_plant,
+from gimc_ros.experiments.calibration import calibrate
+from gimc_ros.control.design import (GimcDesign, _closed_loop_a, discretize_controller, discretize_plant,
                              load_artefact, load_latency_budget, load_threshold, report, synthesize_all)
-from gimc_ros.synthesis import WEIGHTS_K0, SynthesisTimeout, generalized_plant, hinfsyn_bounded
+from gimc_ros.control.synthesis import WEIGHTS_K0, SynthesisTimeout, generalized_plant, hinfsyn_bounded
 
 W = np.logspace(-1, np.log10(np.pi * 1000 * 0.99), 400)
 
@@ -42,7 +42,7 @@ def test_synthesis_is_bounded_in_time():
 
 def _rho(g, k, gain=1.0, delay_samples=0):
     """Spectral radius of the sampled loop with k scaled by gain and an integer input delay."""
-    from gimc_ros.factorization import DSS
+    from gimc_ros.control.factorization import DSS
 
     n = g.order
     A = np.zeros((n + delay_samples, n + delay_samples))

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import yaml
 
-from gimc_ros.design import load_threshold
+from gimc_ros.control.design import load_threshold
 
 X = 5e-3
 ROOT = Path(__file__).resolve().parents[1]
@@ -117,14 +117,14 @@ def test_mass_fault_keeps_ball_levitated(nodes, probe):
     t_f = fault_time(probe, "mass_kg")
     assert t_f >= 0.5
     probe.wait_sim(t_f + 3.0, timeout=90, procs=nodes)
-    # levitated as in gimc_ros.scenarios.metrics: no contact, back within 0.5 mm at the end
+    # levitated as in gimc_ros.experiments.scenarios.metrics: no contact, back within 0.5 mm at the end
     assert not probe.contacts(), probe.contacts()
     assert_levitated(probe, t_from=probe.t_sim - 0.3, min_samples=20)
     g = probe.gaps(probe.t_sim - 0.5)
     assert np.max(np.abs(g[:, 1] - X)) < 0.05e-3  # settled back at 5 mm
     # the lighter ball jumps towards the magnet: the transient matches the offline closed loop
-    from gimc_ros.design import GimcDesign
-    from gimc_ros.scenarios import Scenario, simulate
+    from gimc_ros.control.design import GimcDesign
+    from gimc_ros.sim.closedloop import Scenario, simulate
 
     sc = Scenario("mass", "mass fault", t_f + 3.0, None, [(t_f, "mass_kg", 0.197)], t_f)
     tr = simulate(GimcDesign.build(), "GIMC_detector", sc, load_threshold(), latency_s=0.0002)
@@ -202,8 +202,8 @@ def test_invalid_parameters_refused_with_reason_and_old_value_kept(nodes, probe)
     """Every parameter of both nodes against the whole matrix of bad values, through the real
     SetParameters service; each refusal names the value and the allowed range, and a get
     afterwards shows the old value. Read-only ones are refused as read-only."""
-    from gimc_ros.nodes.controller_node import controller_specs
-    from gimc_ros.nodes.plant_sim_node import plant_specs
+    from gimc_ros.ros.specs import controller_specs
+    from gimc_ros.ros.specs import plant_specs
 
     start_pair(nodes)
     probe.wait_sim(0.2, timeout=60, procs=nodes)
@@ -359,7 +359,7 @@ def _cli(args, domain, timeout):
 
     from conftest import node_env
 
-    return subprocess.run([sys.executable, "-m", "gimc_ros.ros_cli", *args], env=node_env(domain),
+    return subprocess.run([sys.executable, "-m", "gimc_ros.cli", *args], env=node_env(domain),
                           capture_output=True, text=True, timeout=timeout, start_new_session=True)
 
 

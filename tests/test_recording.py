@@ -12,7 +12,7 @@ import time
 import numpy as np
 import yaml
 
-from gimc_ros.recording import completeness, read_bag
+from gimc_ros.ros.recording import completeness, read_bag
 
 RUN_S = 30.0
 FAULT_AT_S = 10.0  # wall-clock seconds into the run: the 1.5 ms delay, so the bag has a switch
@@ -32,7 +32,7 @@ def _stop(proc, timeout=15.0) -> int:
 
 
 def test_record_30s_run_every_published_sample_in_the_bag(nodes, ros_domain, tmp_path):
-    from gimc_ros.ros_cli import RosSession
+    from gimc_ros.ros.session import RosSession
 
     bag_dir, st = tmp_path / "bag", {k: tmp_path / f"{k}.json" for k in ("plant", "controller", "recorder")}
     rec = nodes.start("recorder", node_args=("--out", str(bag_dir), "--stats-out", str(st["recorder"])))
@@ -105,7 +105,7 @@ def test_recorder_refuses_bad_arguments_clearly(ros_domain, tmp_path):
     from conftest import ROOT, node_env
 
     def run(*args):
-        return subprocess.run([sys.executable, "-m", "gimc_ros.nodes.recorder_node", *args], cwd=ROOT,
+        return subprocess.run([sys.executable, "-m", "gimc_ros.ros.recorder", *args], cwd=ROOT,
                               env=node_env(ros_domain), capture_output=True, text=True, timeout=60)
 
     r = run("--out", str(tmp_path / "a"), "--topics", "gap,bogus")

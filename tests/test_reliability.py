@@ -136,7 +136,7 @@ def test_bad_measurements_are_held_counted_and_reported(nodes, probe):
     controller holds its previous command for each, counts them and reports WARN."""
     from sensor_msgs.msg import Range
 
-    from gimc_ros.nodes.common import SENSOR_QOS
+    from gimc_ros.ros.qos import SENSOR_QOS
 
     nodes.start("controller")
     cmds = []

@@ -72,9 +72,9 @@ def _start(host, module, args, log, domain):
 
 
 def test_loop_across_two_hosts_and_link_cut(two_hosts, tmp_path, ros_domain):
-    ctl = _start(two_hosts["B"], "gimc_ros.nodes.controller_node", ["--stats-out", str(tmp_path / "ctl.json")],
+    ctl = _start(two_hosts["B"], "controller_node", ["--stats-out", str(tmp_path / "ctl.json")],
                  tmp_path / "controller.log", ros_domain)
-    plant = _start(two_hosts["A"], "gimc_ros.nodes.plant_sim_node",
+    plant = _start(two_hosts["A"], "plant_sim_node",
                    ["--stats-out", str(tmp_path / "plant.json"), "--duration", "5"],
                    tmp_path / "plant.log", ros_domain)
     try:

@@ -6,8 +6,8 @@ measured with the same probes as the project's nodes (see :mod:`gimc_ros.bench`)
 tick lateness against the ideal schedule t0 + k Ts, the latency from a measurement's stamp to
 its command's arrival at the plant, and the controller's step time.
 
-    python -m gimc_ros.bench_baseline plant --duration 60 --rate 1000 --out plant.json
-    python -m gimc_ros.bench_baseline controller --out controller.json
+    python -m gimc_ros.bench.baseline plant --duration 60 --rate 1000 --out plant.json
+    python -m gimc_ros.bench.baseline controller --out controller.json
 """
 from __future__ import annotations
 
@@ -25,7 +25,7 @@ def _plant(args) -> int:
     from rclpy.node import Node
     from sensor_msgs.msg import JointState, Range
 
-    from .simulator import MaglevSimulator, SimConfig
+    from ..sim.simulator import MaglevSimulator, SimConfig
 
     rclpy.init()
     node = Node("plant_sim")
@@ -95,7 +95,7 @@ def _controller(args) -> int:
     from rclpy.node import Node
     from sensor_msgs.msg import JointState, Range
 
-    from .design import GimcDesign
+    from ..control.design import GimcDesign
 
     rclpy.init()
     node = Node("controller")
@@ -140,7 +140,7 @@ def _dump(path, d):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m gimc_ros.bench_baseline")
+    ap = argparse.ArgumentParser(prog="python -m gimc_ros.bench.baseline")
     ap.add_argument("role", choices=("plant", "controller"))
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--rate", type=float, default=1000.0)

@@ -33,31 +33,25 @@ from pathlib import Path
 
 import numpy as np
 
+from ..ros.session import ros_env
+
 
 #: SCHED_FIFO priority asked for by our nodes (refused gracefully, and logged, without the right);
 #: $GIMC_BENCH_RT_PRIORITY overrides it (0 = normal scheduling)
 RT_PRIORITY = int(os.environ.get("GIMC_BENCH_RT_PRIORITY", "20"))
 
 
-def _env(domain: int) -> dict:
-    env = dict(os.environ)
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    env["ROS_DOMAIN_ID"] = str(domain)
-    env.setdefault("PYTHONUNBUFFERED", "1")
-    return env
-
-
 def _commands(kind: str, duration: float, rate: float, tmp: Path) -> tuple[list, list]:
     py = sys.executable
     if kind == "baseline":
-        ctl = [py, "-m", "gimc_ros.bench_baseline", "controller", "--out", str(tmp / "ctl.json")]
-        plant = [py, "-m", "gimc_ros.bench_baseline", "plant", "--duration", str(duration), "--rate", str(rate),
+        ctl = [py, "-m", "gimc_ros.bench.baseline", "controller", "--out", str(tmp / "ctl.json")]
+        plant = [py, "-m", "gimc_ros.bench.baseline", "plant", "--duration", str(duration), "--rate", str(rate),
                  "--out", str(tmp / "plant.json")]
     else:
         rt = f"rt_priority:={RT_PRIORITY}"
-        ctl = [py, "-m", "gimc_ros.nodes.controller_node", "--stats-out", str(tmp / "ctl.json"),
+        ctl = [py, "-m", "controller_node", "--stats-out", str(tmp / "ctl.json"),
                "--ros-args", "-p", rt]
-        plant = [py, "-m", "gimc_ros.nodes.plant_sim_node", "--stats-out", str(tmp / "plant.json"),
+        plant = [py, "-m", "plant_sim_node", "--stats-out", str(tmp / "plant.json"),
                  "--duration", str(duration), "--ros-args", "-p", f"rate_hz:={rate}", "-p", rt]
     return ctl, plant
 
@@ -112,7 +106,7 @@ def run_one(kind: str, duration: float, rate: float, domain: int, hog: bool = Fa
         tmp = Path(d)
         log = open(tmp / "log.txt", "w")
         ctl_cmd, plant_cmd = _commands(kind, duration, rate, tmp)
-        env = _env(domain)
+        env = ros_env(domain)
         ctl = _Proc(ctl_cmd, env, log)
         time.sleep(1.0)
         plant = _Proc(plant_cmd, env, log)

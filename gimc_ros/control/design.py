@@ -1,7 +1,7 @@
 """Designed controllers: synthesis, the versioned artefact, discretisation and the design report.
 
 ``gimc design`` synthesises K0 and K (``synthesis``), writes the full-order continuous
-controllers to ``gimc_ros/data/controllers.npz`` (the versioned artefact every node and
+controllers to ``gimc_ros/control/data/controllers.npz`` (the versioned artefact every node and
 simulation loads; a test proves it equals a fresh synthesis), and prints the report.
 
 Discretisation at Ts = 1 ms (measured, see ``gimc design`` and the README):
@@ -25,11 +25,10 @@ from pathlib import Path
 import control as ct
 import numpy as np
 
-from .analysis import margins
+from .margins import margins
 from .factorization import (DSS, OBSERVER_POLES_RAD_S, detector_filter, place_observer_gain,
                             plant_observer_gain, youla_q)
-from .plant import NOMINAL, MaglevParams, linear_model
-from .simulator import TS_S
+from .plant import NOMINAL, TS_S, MaglevParams, linear_model
 from .synthesis import WEIGHTS_K, WEIGHTS_K0, Weights, residualize_fast, synthesize
 
 ARTEFACT = Path(__file__).resolve().parent / "data" / "controllers.npz"

@@ -11,11 +11,12 @@ the consistent gap 4.93 mm changes the linear model by under 2 %.)
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
 G_M_S2 = 9.81  #: gravitational acceleration (m/s^2)
+TS_S = 1e-3  #: controller / sensor sample time (s): the 1 kHz loop
 
 
 @dataclass(frozen=True)
@@ -35,9 +36,6 @@ class MaglevParams:
     current_max_A: float = 2.0
     gap_min_m: float = 0.0  #: ball touching the magnet
     gap_max_m: float = 15e-3  #: ball dropped onto its support
-
-    def with_(self, **kw) -> "MaglevParams":
-        return replace(self, **kw)
 
     def magnetic_force_N(self, gap_m: float, current_A: float) -> float:
         """f_mag = k (i / (x + x0))^2, eq. (9)."""

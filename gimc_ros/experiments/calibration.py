@@ -19,8 +19,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .design import GimcDesign
-from .scenarios import SCENARIOS, Scenario, metrics, simulate
+from ..control.design import GimcDesign
+from ..sim.closedloop import Scenario, metrics, simulate
+from .scenarios import SCENARIOS
 
 MARGIN = 1.5
 SEEDS = (1, 2, 3)

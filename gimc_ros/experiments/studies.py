@@ -12,10 +12,11 @@ from pathlib import Path
 import numpy as np
 
 from .calibration import MARGIN
-from .design import GimcDesign, load_threshold
-from .plant import PERTURBED_DELAY_S, PERTURBED_MASS_KG, STABILITY_DELAY_S
-from .scenarios import SCENARIOS, Scenario, metrics, simulate
-from .simulator import TS_S
+from ..control.design import GimcDesign, load_artefact, load_threshold
+from ..control.plant import PERTURBED_DELAY_S, PERTURBED_MASS_KG, STABILITY_DELAY_S, TS_S
+from ..sim.closedloop import Scenario, metrics, simulate
+from .scenarios import SCENARIOS, run_scenarios
+from .tables import fmt, scenario_table
 
 SETTLE_BAND_M = 20e-6  #: settling band after a fault: 2 % of the 1 mm step
 
@@ -82,7 +83,7 @@ def switching_study(design: GimcDesign, threshold: float, out: Path | None = Non
             for lab in ("stability", "perturbed"):
                 r = row[lab]
                 lines.append(f"| {name} | {lab} | {r['levitated']} | {r['peak_abs_deviation_m'] * 1e3:.3f} | "
-                             f"{r['peak_ratio_vs_hard']:.1f} | {_f(r['fault_to_switch_s'])} | {_f(r['settling_time_s'])} | "
+                             f"{r['peak_ratio_vs_hard']:.1f} | {fmt(r['fault_to_switch_s'], '.3f')} | {fmt(r['settling_time_s'], '.3f')} | "
                              f"{r['switches']} |")
         lines.append("")
         lines.append("Switches on the nominal plant with sensor noise (3 seeds, 1 mm step): "
@@ -171,7 +172,7 @@ def calibration_study(design: GimcDesign, threshold: float, out: Path | None = N
         for j in sorted({0, i - 4, i - 2, i, i + 2, i + 4, len(CAL_THRESHOLDS) - 1}):
             if 0 <= j < len(CAL_THRESHOLDS):
                 lines.append(f"| {CAL_THRESHOLDS[j]:.2e} | {far[j]:.2f} | "
-                             + " | ".join(_f(delays[f][j]) for f in delays) + " |")
+                             + " | ".join(fmt(delays[f][j], '.3f') for f in delays) + " |")
         if "recording" in res:
             rr = res["recording"]
             lines += ["", f"From the recording {recording}: max |r| {rr['max_abs_r']:.3e} over "
@@ -236,7 +237,7 @@ def fault_study(design: GimcDesign, threshold: float, out: Path | None = None) -
         for fname, row in res.items():
             g = row["GIMC_detector"]
             lines.append(f"| {fname} | {sv(row['K0'])} | {sv(row['K'])} | {g['detected']} | {g['survives']} | "
-                         f"{_f(g['switch_s'])} | " + " / ".join(f"{row[c]['max_abs_deviation_m'] * 1e3:.2f}"
+                         f"{fmt(g['switch_s'], '.3f')} | " + " / ".join(f"{row[c]['max_abs_deviation_m'] * 1e3:.2f}"
                                                              for c in ("K0", "K", "GIMC_detector")) + " |")
         lines.append("")
         lines.append("Sensor gain and bias faults move the true gap by design (the loop regulates the "
@@ -296,7 +297,6 @@ def sweep_study(design: GimcDesign, threshold: float, out: Path | None = None,
 
 # -- Bode plots (Fig. 5) -----------------------------------------------------------------------
 def bode_study(design: GimcDesign, threshold: float, out: Path | None = None) -> dict:
-    from .design import load_artefact
 
     w = np.logspace(-1, np.log10(np.pi / design.dt * 0.999), 600)
     arte = load_artefact()
@@ -326,8 +326,6 @@ def bode_study(design: GimcDesign, threshold: float, out: Path | None = None) ->
 
 def scenario_study(design: GimcDesign, threshold: float, out: Path | None = None) -> dict:
     """The paper's experiments (``gimc sim --scenario all``): plots and metrics of every scenario."""
-    from .cli import scenario_table
-    from .scenarios import run_scenarios
 
     res = run_scenarios(design, threshold, out if out is not None else Path("out/study"))
     if out is not None:
@@ -340,10 +338,6 @@ def scenario_study(design: GimcDesign, threshold: float, out: Path | None = None
 
 STUDIES = {"scenarios": scenario_study, "switching": switching_study, "calibration": calibration_study, "faults": fault_study,
            "sweep": sweep_study, "bode": bode_study}
-
-
-def _f(x):
-    return "-" if x is None else f"{x:.3f}"
 
 
 def _write(out: Path, name: str, res: dict, lines: list[str]) -> None:

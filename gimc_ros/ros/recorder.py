@@ -2,7 +2,7 @@
 
 For pip installs, where ``ros2 bag record`` is not available; the bag it writes is an ordinary
 rosbag2 bag (``metadata.yaml`` + ``.mcap``) that ``ros2 bag info`` and ``ros2 bag play`` read.
-Topics and types: :data:`gimc_ros.recording.RECORD_TOPICS` (relative names, so a namespace
+Topics and types: :data:`gimc_ros.ros.topics.TOPICS` (relative names, so a namespace
 remap records that rig). Messages are taken serialised (``raw=True``) and written with their
 receive time; nothing is deserialised.
 
@@ -27,10 +27,10 @@ import rclpy
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 
-from gimc_ros.recording import RECORD_TOPICS, BagWriter
-from gimc_ros.ros_cli import qos_for, topic_type
-
-from .common import EXECUTORS, init_rclpy, make_executor, spin_until_shutdown, write_stats
+from .process import EXECUTORS, init_rclpy, make_executor, spin_until_shutdown, write_stats
+from .qos import msg_class, qos_for
+from .recording import BagWriter
+from .topics import TOPICS
 
 
 def _qos(kind: str, depth: int) -> QoSProfile:
@@ -47,11 +47,11 @@ class RecorderNode(Node):
         self.counts: dict[str, int] = {}
         self._subs = {}
         for name in topics:
-            msgtype, kind = RECORD_TOPICS[name]
+            msgtype, kind = TOPICS[name].msgtype, TOPICS[name].qos
             full = self.resolve_topic_name(name)  # namespace and remaps applied
             conn = self.writer.add(full, msgtype)
             self.counts[full] = 0
-            self._subs[full] = self.create_subscription(topic_type(name)[1], name, self._make_cb(conn, full),
+            self._subs[full] = self.create_subscription(msg_class(msgtype), name, self._make_cb(conn, full),
                                                         _qos(kind, depth), raw=True)
         self.get_logger().info(f"recording {', '.join(self.counts)} to {out}")
         # log each topic once its first publisher is matched (endpoint matching, not the graph):
@@ -89,17 +89,17 @@ def main(argv=None) -> int:
     argv = list(sys.argv if argv is None else argv)
     ap = argparse.ArgumentParser(prog="recorder_node", description=__doc__.split("\n")[0])
     ap.add_argument("--out", required=True, help="bag directory to create (must not exist)")
-    ap.add_argument("--topics", default=",".join(RECORD_TOPICS),
-                    help=f"comma-separated topics (default: all of {', '.join(RECORD_TOPICS)})")
+    ap.add_argument("--topics", default=",".join(TOPICS),
+                    help=f"comma-separated topics (default: all of {', '.join(TOPICS)})")
     ap.add_argument("--depth", type=int, default=2000, help="history kept per 1 kHz topic (default 2000)")
     ap.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     ap.add_argument("--executor", choices=EXECUTORS, default=os.environ.get("GIMC_EXECUTOR", "events"))
     ap.add_argument("--stats-out", default=None, metavar="PATH", help="per-topic counts as JSON at exit")
     ours = ap.parse_args(remove_ros_args(argv)[1:])
     topics = list(dict.fromkeys(t.strip() for t in ours.topics.split(",") if t.strip()))  # no repeats
-    bad = [t for t in topics if t not in RECORD_TOPICS]
+    bad = [t for t in topics if t not in TOPICS]
     if bad or not topics:
-        print(f"recorder_node: unknown topic(s) {bad or topics!r}; allowed: {', '.join(RECORD_TOPICS)}",
+        print(f"recorder_node: unknown topic(s) {bad or topics!r}; allowed: {', '.join(TOPICS)}",
               file=sys.stderr)
         return 2
     if not (1 <= ours.depth <= 1_000_000):
@@ -123,6 +123,7 @@ def main(argv=None) -> int:
     if ours.stats_out:
         write_stats(ours.stats_out, {"recorded": result, "bag": ours.out})
     return 0
+
 
 
 if __name__ == "__main__":

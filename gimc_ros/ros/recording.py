@@ -1,6 +1,6 @@
 """rosbag2 recording of the service's topics, and its read-back check (no ROS import).
 
-The recorder node (:mod:`gimc_ros.nodes.recorder_node`, ``gimc record``) takes every message of
+The recorder node (:mod:`gimc_ros.ros.recorder`, ``recorder_node``, ``gimc record``) takes every message of
 the nodes' own topics as serialised CDR (rclpy ``raw=True``: nothing is deserialised on the way)
 and writes it, stamped with its receive time, to a rosbag2 bag (version 9, MCAP storage, with
 ``metadata.yaml``) through the ``rosbags`` package. ``ros2 bag info`` / ``ros2 bag play`` read
@@ -31,18 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-#: relative topic name -> (ROS 2 message type, QoS kind of :mod:`gimc_ros.nodes.common`)
-RECORD_TOPICS = {
-    "gap": ("sensor_msgs/msg/Range", "sensor"),
-    "coil_current": ("sensor_msgs/msg/JointState", "sensor"),
-    "residual": ("std_msgs/msg/Float64", "sensor"),
-    "residual_f": ("std_msgs/msg/Float64", "sensor"),
-    "switch_state": ("std_msgs/msg/Bool", "sensor"),
-    "true_state": ("sensor_msgs/msg/JointState", "sensor"),
-    "events": ("std_msgs/msg/String", "latched"),
-    "active_controller": ("std_msgs/msg/String", "latched"),
-    "/diagnostics": ("diagnostic_msgs/msg/DiagnosticArray", "diag"),
-}
+from .topics import TOPICS
 
 
 def typestore():

@@ -31,9 +31,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .plant import G_M_S2, NOMINAL, MaglevParams
+from ..control.plant import G_M_S2, NOMINAL, TS_S, MaglevParams
 
-TS_S = 1e-3  #: controller / sensor sample time
 SUBSTEPS = 10  #: internal RK4 steps per sample (h = 0.1 ms)
 H_S = TS_S / SUBSTEPS
 QUEUE_LEN = 1024  #: pending commands; more than 100 ms of delay at 1 kHz

@@ -1,0 +1,1 @@
+"""``gimc bench``: the live loop measured stage by stage, against the machine's floor."""

@@ -1,0 +1,1 @@
+"""The ``gimc`` command line: :func:`gimc_ros.cli.main.main`."""

@@ -1,0 +1,67 @@
+"""``gimc bench``: the real 1 kHz loop (both nodes as processes) against the floor and a baseline."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from ..experiments.tables import fmt
+
+
+def cmd_bench(args) -> int:
+    from ..bench.loop import bench, sweep
+
+    out = Path(args.out)
+    if args.sweep:
+        rates = [float(r) for r in args.rates.split(",")]
+        rows = sweep(rates, args.duration, args.domain)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "sweep.json").write_text(json.dumps(rows, indent=2))
+        if args.json:
+            print(json.dumps(rows, indent=2))
+        else:
+            print("rate Hz   samples  missed deadlines  missed samples  share     latency p99 us  holds")
+            for r in rows:
+                print(f"{r['rate_hz']:7.0f} {r['samples']:9d} {r['missed_deadlines']:17d} {r['missed_samples']:15d}"
+                      f"  {r['missed_share']:.5f}  {fmt(r['latency_p99_us']):>14s}  {r['holds']}")
+            held = [r["rate_hz"] for r in rows if r["holds"]]
+            print(f"highest rate that holds (< 0.1 % missed): {max(held) if held else None} Hz")
+        return 0
+    res = bench(args.duration, args.rate, args.hog, args.domain, out)
+    if args.json:
+        print(json.dumps(res, indent=2))
+        return 0
+    m = res["machine"]
+    print(f"{res['rate_hz']:.0f} Hz for {res['duration_s']:.0f} s{' with a CPU hog' if res['hog'] else ''}; "
+          f"{m['cores']} cores, Linux {m['kernel']}, Python {m['python']}, rclpy {m['rclpy']}, {m['rmw']}")
+    rows = [("samples published / expected", lambda r: f"{r['samples']} / {r['expected_samples']}"),
+            ("answered", lambda r: str(r["answered"])),
+            ("missed deadlines (> Ts/2 late)", lambda r: str(r["missed_deadlines"])),
+            ("period error p50/p99/max us", lambda r: "/".join(fmt(r["period_error_us"][k]) for k in ("p50", "p99", "max"))),
+            ("latency p50/p99/p99.9/max us", lambda r: "/".join(fmt(r["latency_us"][k]) for k in ("p50", "p99", "p999", "max"))),
+            ("command within the same sample", lambda r: f"{100 * r['same_sample_share']:.2f} %"),
+            ("step p50/p99 us", lambda r: "/".join(fmt(r["step_us"][k]) for k in ("p50", "p99"))),
+            ("plant CPU % / peak RSS MB", lambda r: f"{r['plant']['cpu_pct']:.0f} / {r['plant']['peak_rss_mb']:.0f}"),
+            ("controller CPU % / peak RSS MB", lambda r: f"{r['controller']['cpu_pct']:.0f} / {r['controller']['peak_rss_mb']:.0f}")]
+    print(f"{'':34s} {'ours':>28s} {'baseline':>28s}")
+    for lab, f in rows:
+        print(f"{lab:34s} {f(res['ours']):>28s} {f(res['baseline']):>28s}")
+    rat = res["ratio_ours_over_baseline"]
+    print("ratio ours/baseline: latency p50 {} p99 {} p99.9 {}; period error p99 {}; step p99 {}".format(
+        *(fmt(x) for x in (rat["latency_us"]["p50"], rat["latency_us"]["p99"], rat["latency_us"]["p999"],
+                            rat["period_error_us"]["p99"], rat["step_us"]["p99"]))))
+    print(f"wrote {out}/bench.json and plots")
+    return 0
+
+
+def add_subcommands(sub) -> None:
+    """Register ``bench`` on an argparse ``sub`` (subparsers) object."""
+    p = sub.add_parser("bench", help="benchmark the real 1 kHz loop against a plain-rclpy baseline")
+    p.add_argument("--duration", type=float, default=60.0, help="seconds per run (default 60)")
+    p.add_argument("--rate", type=float, default=1000.0, help="sample rate in Hz (default 1000)")
+    p.add_argument("--hog", action="store_true", help="run a CPU hog (busy loop) meanwhile")
+    p.add_argument("--sweep", action="store_true", help="rate sweep of our loop instead")
+    p.add_argument("--rates", default="1000,2000,5000,10000", help="rates of the sweep (Hz)")
+    p.add_argument("--domain", type=int, default=77, help="first ROS_DOMAIN_ID to use")
+    p.add_argument("--out", default="out/bench")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_bench)

@@ -1,0 +1,75 @@
+"""Latest values of the service's topics, for ``gimc monitor`` and ``gimc demo``."""
+from __future__ import annotations
+
+import json
+import math
+import threading
+
+from ..ros.session import RosSession, diag_values
+
+
+class Live:
+    """Latest values of the project's topics, for monitor and demo."""
+
+    def __init__(self, s: RosSession, record: bool = False, fast_extras: bool = True):
+        self.gap = math.nan
+        self.t_plant = math.nan
+        self.true_gap = math.nan
+        self.current = math.nan
+        self.cmd = math.nan
+        self.r = math.nan
+        self.switch = None
+        self.active = "?"
+        self.events = []
+        self.switch_log = []
+        self.diag = {}
+        self.record = record
+        self.rec_state = []  # (t_sim, gap, current)
+        self.rec_r = []  # (t_wall, r)
+        self.stamp0_ns = None
+        self._lock = threading.Lock()
+        s.subscribe("true_state", self._state)
+        s.subscribe("residual", self._r)
+        s.subscribe("active_controller", self._active)
+        s.subscribe("events", self._event)
+        s.subscribe("/diagnostics", self._diag)
+        if fast_extras:  # two more 1 kHz streams: the monitor shows them, the demo does not
+            s.subscribe("switch_state", self._switch)
+            s.subscribe("coil_current", self._cmd)
+
+    def _state(self, m):
+        st = m.header.stamp
+        if self.stamp0_ns is None:
+            return  # the plant's 'start' event (latched) gives the stamp of sample 0
+        self.t_plant = (st.sec * 1_000_000_000 + st.nanosec - self.stamp0_ns) * 1e-9
+        self.true_gap, self.current = m.position[0], m.effort[0]
+        if self.record:
+            self.rec_state.append((self.t_plant, self.true_gap, self.current))
+
+    def _r(self, m):
+        self.r = m.data
+        if self.record:
+            self.rec_r.append((self.t_plant, m.data))
+
+    def _cmd(self, m):
+        self.cmd = m.effort[0] if m.effort else math.nan
+
+    def _switch(self, m):
+        self.switch = m.data
+
+    def _active(self, m):
+        self.active = m.data
+        self.switch_log.append((self.t_plant, m.data))
+
+    def _event(self, m):
+        try:
+            e = json.loads(m.data)
+        except ValueError:
+            e = {"raw": m.data}
+        if e.get("kind") == "start":
+            self.stamp0_ns = int(e["stamp0_ns"])
+        self.events.append(e)
+
+    def _diag(self, m):
+        for st in m.status:
+            self.diag[st.name.split(":")[0]] = diag_values(st)

@@ -1,0 +1,1 @@
+"""The design artefact (controllers.npz), written by ``gimc design``."""

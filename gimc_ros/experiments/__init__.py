@@ -1,0 +1,1 @@
+"""Experiments (no ROS): the paper's scenarios, J_th calibration, studies, tables and plots."""

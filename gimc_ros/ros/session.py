@@ -1,0 +1,267 @@
+"""Client side of the service: an rclpy session for the CLI and the tests, node processes.
+
+:class:`RosSession` owns an rclpy context, one node and an executor thread, with blocking
+helpers for the standard parameter services and for subscriptions. :func:`ros_env` gives every
+process this project starts LOCALHOST discovery (the network rule) and a domain.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from .qos import qos_for, topic_type
+
+
+def ros_env(domain: int | None = None, base: dict | None = None) -> dict:
+    env = dict(os.environ if base is None else base)
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    if domain is not None:
+        env["ROS_DOMAIN_ID"] = str(domain)
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    return env
+
+
+def apply_env(domain: int | None) -> None:
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    if domain is not None:
+        os.environ["ROS_DOMAIN_ID"] = str(domain)
+
+
+class RosSession:
+    """An rclpy context of its own, one node, a SingleThreadedExecutor spinning in a thread;
+    blocking helpers for the parameter services and for subscriptions. Usable by tests too."""
+
+    def __init__(self, name: str = "gimc_cli", domain: int | None = None):
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.node import Node
+
+        apply_env(domain)
+        self.context = rclpy.Context()
+        rclpy.init(args=[], context=self.context, domain_id=domain)
+        self.node = Node(f"{name}_{os.getpid()}", context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+        self._clients = {}
+
+    def _spin(self):
+        from rclpy.executors import ExternalShutdownException
+
+        try:
+            while self.context.ok():
+                self.executor.spin_once(timeout_sec=0.05)
+        except (ExternalShutdownException, Exception):  # noqa: BLE001 - shutting down
+            pass
+
+    def close(self) -> None:
+        try:
+            self.context.try_shutdown()
+        except Exception:  # noqa: BLE001
+            pass
+        self._thread.join(timeout=2.0)
+        try:
+            self.executor.shutdown(timeout_sec=1.0)
+            self.node.destroy_node()
+        except Exception:  # noqa: BLE001
+            pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # ---------------------------------------------------------------- services
+    def _client(self, srv_type, name: str):
+        key = (srv_type, name)
+        if key not in self._clients:
+            self._clients[key] = self.node.create_client(srv_type, name)
+        return self._clients[key]
+
+    def call(self, srv_type, name: str, request, timeout: float = 5.0):
+        cli = self._client(srv_type, name)
+        if not cli.wait_for_service(timeout_sec=timeout):
+            raise TimeoutError(f"service {name} not available after {timeout} s")
+        # Just after discovery Fast DDS may drop the response ("failed to send response"): the
+        # server has not matched our reply reader yet. Re-send (all our requests are idempotent).
+        end = time.monotonic() + timeout
+        attempt = 0.5
+        while True:
+            done = threading.Event()
+            fut = cli.call_async(request)
+            fut.add_done_callback(lambda f: done.set())
+            left = end - time.monotonic()
+            if done.wait(max(0.05, min(attempt, left))):
+                return fut.result()
+            cli.remove_pending_request(fut)
+            attempt = min(attempt * 2, 2.0)
+            if time.monotonic() >= end:
+                raise TimeoutError(f"service {name} did not answer within {timeout} s")
+
+    @staticmethod
+    def _target(node: str) -> str:
+        return node if node.startswith("/") else "/" + node
+
+    def get_params(self, node: str, names: list[str], timeout: float = 5.0) -> dict:
+        from rcl_interfaces.srv import GetParameters
+        from rclpy.parameter import parameter_value_to_python
+
+        req = GetParameters.Request(names=list(names))
+        res = self.call(GetParameters, self._target(node) + "/get_parameters", req, timeout)
+        if len(res.values) != len(names):
+            raise KeyError(f"{node}: parameters {names} not all declared")
+        out = {}
+        for n, v in zip(names, res.values):
+            if v.type == 0:
+                raise KeyError(f"{node} has no parameter {n!r}")
+            out[n] = parameter_value_to_python(v)
+        return out
+
+    def describe(self, node: str, name: str, timeout: float = 5.0):
+        from rcl_interfaces.srv import DescribeParameters
+
+        res = self.call(DescribeParameters, self._target(node) + "/describe_parameters",
+                        DescribeParameters.Request(names=[name]), timeout)
+        return res.descriptors[0] if res.descriptors else None
+
+    def set_param(self, node: str, name: str, value, timeout: float = 5.0) -> tuple[bool, str]:
+        """Set one parameter with its Python value (float/int/str/bool) -> (accepted, reason)."""
+        from rcl_interfaces.srv import SetParameters
+        from rclpy.parameter import Parameter
+
+        p = Parameter(name, value=value).to_parameter_msg()
+        res = self.call(SetParameters, self._target(node) + "/set_parameters",
+                        SetParameters.Request(parameters=[p]), timeout)
+        r = res.results[0]
+        return bool(r.successful), r.reason
+
+    # ---------------------------------------------------------------- topics
+    def subscribe(self, topic: str, callback):
+        key, mtype, qos = topic_type(topic)
+        return self.node.create_subscription(mtype, key, callback, qos_for(qos))
+
+    def wait_for(self, predicate, timeout: float, period: float = 0.02) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if predicate():
+                return True
+            time.sleep(period)
+        return bool(predicate())
+
+
+def parse_value(text: str, ptype: int | None = None):
+    """Turn the command-line ``text`` into a Python value of parameter type ``ptype``
+    (rcl_interfaces ParameterType), or guess (bool, int, float, str) when unknown."""
+    low = text.strip().lower()
+    if ptype == 1:  # BOOL
+        if low in ("true", "1", "yes", "on"):
+            return True
+        if low in ("false", "0", "no", "off"):
+            return False
+        return text
+    if ptype == 2:  # INTEGER
+        try:
+            return int(text)
+        except ValueError:
+            return text
+    if ptype == 3:  # DOUBLE
+        try:
+            return float(text)
+        except ValueError:
+            return text
+    if ptype == 4:  # STRING
+        return text
+    if low in ("true", "false"):
+        return low == "true"
+    for conv in (int, float):
+        try:
+            return conv(text)
+        except ValueError:
+            pass
+    return text
+
+
+def diag_values(status) -> dict:
+    """A DiagnosticStatus's key/values as numbers or bools where they parse."""
+    out = {}
+    for kv in status.values:
+        v = kv.value
+        try:
+            out[kv.key] = float(v) if v not in ("True", "False") else v == "True"
+        except ValueError:
+            out[kv.key] = v
+    return out
+
+
+def parse_value(text: str, ptype: int | None = None):
+    """Turn the command-line ``text`` into a Python value of parameter type ``ptype``
+    (rcl_interfaces ParameterType), or guess (bool, int, float, str) when unknown."""
+    low = text.strip().lower()
+    if ptype == 1:  # BOOL
+        if low in ("true", "1", "yes", "on"):
+            return True
+        if low in ("false", "0", "no", "off"):
+            return False
+        return text
+    if ptype == 2:  # INTEGER
+        try:
+            return int(text)
+        except ValueError:
+            return text
+    if ptype == 3:  # DOUBLE
+        try:
+            return float(text)
+        except ValueError:
+            return text
+    if ptype == 4:  # STRING
+        return text
+    if low in ("true", "false"):
+        return low == "true"
+    for conv in (int, float):
+        try:
+            return conv(text)
+        except ValueError:
+            pass
+    return text
+
+
+def diag_values(status) -> dict:
+    """A DiagnosticStatus's key/values as numbers or bools where they parse."""
+    out = {}
+    for kv in status.values:
+        v = kv.value
+        try:
+            out[kv.key] = float(v) if v not in ("True", "False") else v == "True"
+        except ValueError:
+            out[kv.key] = v
+    return out
+
+
+def start_node(module: str, env: dict, log_path: Path | None, args: list[str] = ()) -> subprocess.Popen:
+    out = open(log_path, "w") if log_path else subprocess.DEVNULL
+    return subprocess.Popen([sys.executable, "-m", module, *args], env=env, stdout=out,
+                            stderr=subprocess.STDOUT, start_new_session=True)
+
+
+def stop_node(p: subprocess.Popen, timeout: float = 5.0) -> int | None:
+    if p.poll() is None:
+        try:
+            os.killpg(p.pid, signal.SIGINT)
+        except ProcessLookupError:
+            pass
+        try:
+            p.wait(timeout)
+        except subprocess.TimeoutExpired:
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            p.wait(timeout)
+    return p.returncode

@@ -1,0 +1,83 @@
+"""The parameters of both nodes: the one source of truth.
+
+The nodes declare these; ``gimc docs`` writes params/*.yaml and docs/parameters.md from them;
+``tests/test_layout.py`` checks that those files match, and ``tests/test_nodes_e2e.py`` pins
+the ranges against an independent table.
+"""
+from __future__ import annotations
+
+from ..control.detector import SWITCH_RULES
+from ..control.plant import NOMINAL
+from ..control.stepper import MODES, SWITCH_INITS
+from .params import ParamSpec
+
+INT32_MAX = 2**31 - 1
+
+
+def plant_specs() -> list[ParamSpec]:
+    p = NOMINAL
+    return [
+        ParamSpec("timing", "realtime", "'realtime': 1 kHz on the wall clock; 'lockstep': sample k+1 "
+                  "only once the command for sample k arrived (or lockstep_timeout_s)", "str",
+                  choices=("realtime", "lockstep"), read_only=True),
+        ParamSpec("rate_hz", 1000.0, "sample rate of the loop; the simulator still advances one 1 ms "
+                  "sample per tick, so other rates are for timing benchmarks only (gimc bench --sweep)",
+                  lo=100.0, hi=20000.0, unit="Hz", read_only=True),
+        ParamSpec("lockstep_timeout_s", 0.1, "lockstep: how long to wait for the command of a sample "
+                  "before advancing anyway (counted)", lo=0.001, hi=10.0, unit="s", read_only=True),
+        ParamSpec("lockstep_latency_s", 0.0002, "lockstep: the simulated controller+transport latency "
+                  "of every command", lo=0.0, hi=0.01, unit="s"),
+        ParamSpec("seed", 0, "sensor-noise generator seed", "int", lo=0, hi=INT32_MAX, read_only=True),
+        ParamSpec("true_state_every", 1, "publish true_state every N samples", "int", lo=1, hi=1000,
+                  read_only=True),
+        ParamSpec("wait_for_controller", True, "hold sample 0 until gap has wait_for_subscribers "
+                  "subscribers and coil_current a publisher", "bool", read_only=True),
+        ParamSpec("wait_for_subscribers", 1, "with wait_for_controller: the gap subscribers to wait "
+                  "for (2 = the controller and a recorder, so the bag has sample 0)", "int", lo=1,
+                  hi=100, read_only=True),
+        ParamSpec("rt_priority", 0, "SCHED_FIFO priority of the 1 kHz loop thread (0: normal "
+                  "scheduling)", "int", lo=0, hi=99, read_only=True),
+        ParamSpec("mass_kg", p.mass_kg, "ball mass (nominal 0.357 kg; Table II: 0.197 kg)",
+                  lo=0.05, hi=2.0, unit="kg"),
+        ParamSpec("delay_s", 0.0, "injected actuator/communication delay added to every command "
+                  "(0.1 ms resolution)", lo=0.0, hi=0.01, unit="s"),
+        ParamSpec("noise_std_m", 2e-6, "gap sensor white noise, standard deviation", lo=0.0, hi=1e-4,
+                  unit="m"),
+        ParamSpec("force_disturbance_N", 0.0, "constant external force on the ball, positive pushes "
+                  "it down (away from the magnet)", lo=-5.0, hi=5.0, unit="N"),
+        ParamSpec("sensor_gain", 1.0, "gap sensor gain fault: measured = gain x gap + bias + noise",
+                  lo=0.5, hi=1.5),
+        ParamSpec("sensor_bias_m", 0.0, "gap sensor bias fault", lo=-2e-3, hi=2e-3, unit="m"),
+        ParamSpec("coil_gain", 1.0, "actuator gain: scales k of (9); 0.7 = a coil 30 % weaker",
+                  lo=0.3, hi=1.5),
+    ]
+
+
+def controller_specs(threshold: float) -> list[ParamSpec]:
+    return [
+        ParamSpec("threshold", threshold, "detector threshold J_th on |r| (m); default: the "
+                  "calibrated value stored with the controllers", lo=0.0, hi=1e-2, lo_open=True, unit="m"),
+        ParamSpec("mode", "auto", "'auto': the detector switch decides; 'k0': q never applied; "
+                  "'k': q always applied (plain GIMC, y -> u map K)", "str", choices=MODES),
+        ParamSpec("reference_m", 0.0, "gap set-point as an offset from X = 5 mm (positive = bigger "
+                  "gap): 0.001 commands the 1 mm step", lo=-2e-3, hi=3e-3, unit="m"),
+        ParamSpec("rule", "latched", "switch rule: memoryless (paper), latched, hysteresis, backoff; changing "
+                  "it re-arms the switch", "str", choices=SWITCH_RULES),
+        ParamSpec("switch_init", "bumpless", "what a switch-on does to the states: 'bumpless' (zero "
+                  "Q's, observer re-seeded at the measurement: f = q = 0, the command continuous), "
+                  "'k_reset' (zero K0's, the observer's and Q's: K from zero state), 'q_reset' (zero "
+                  "Q's), 'running' (nothing, the paper's structure)", "str", choices=SWITCH_INITS),
+        ParamSpec("ramp_s", 0.0, "time over which q's gain moves between 0 and 1 on a switch",
+                  lo=0.0, hi=10.0, unit="s"),
+        ParamSpec("rt_priority", 0, "SCHED_FIFO priority of the executor thread (0: normal "
+                  "scheduling)", "int", lo=0, hi=99, read_only=True),
+        ParamSpec("stale_after_s", 0.01, "no measurement for this long = measurements stale: "
+                  "noticed (counted, logged, ERROR on /diagnostics at once); the plant keeps the last "
+                  "command; must be below lost_peer_timeout_s", lo=0.002, hi=0.5, unit="s",
+                  read_only=True),
+        ParamSpec("lost_peer_timeout_s", 0.25, "no measurement for this long = lost peer: coil off "
+                  "(the safe state), ERROR on /diagnostics, states re-initialised when measurements "
+                  "return", lo=0.002, hi=1.0, unit="s", read_only=True),
+        ParamSpec("diagnostics_period_s", 1.0, "period of /diagnostics", lo=0.1, hi=60.0, unit="s",
+                  read_only=True),
+    ]

@@ -1,0 +1,140 @@
+"""Closed loop offline: a controller stepped once per sample against the nonlinear simulator,
+with the timing model of the ROS service (a command takes effect ``latency_s`` after its sample),
+and the metrics every study and the live demo report.
+
+Controllers: ``K0`` and ``K`` alone, ``GIMC`` (Fig. 1, q always applied) and ``GIMC_detector``
+(Fig. 2, with H and the switch). Metrics are computed on the evaluation window of the scenario
+(from the step, or from the fault), from the true gap.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..control.design import GimcDesign
+from ..control.plant import TS_S
+from ..control.stepper import GimcStepper, LtiStepper
+from .simulator import MaglevSimulator, SimConfig
+
+CONTROLLERS = ("K0", "K", "GIMC", "GIMC_detector")
+STEP_M = 1e-3  #: the paper's reference step (m)
+OSCILLATION_RMS_M = 10e-6  #: error std over the last 0.3 s above this = a sustained oscillation
+
+
+@dataclass
+class Scenario:
+    name: str
+    description: str
+    duration_s: float
+    step_time_s: float | None  #: time of the 1 mm reference step, None for no step
+    faults: list = field(default_factory=list)  #: (t_s, attribute, value) applied to the simulator
+    window_start_s: float = 0.0  #: start of the evaluation window
+    controllers: tuple = CONTROLLERS
+
+
+@dataclass
+class Trace:
+    t_s: np.ndarray
+    gap_m: np.ndarray  #: true gap
+    ref_m: np.ndarray  #: reference (absolute gap)
+    current_A: np.ndarray  #: applied coil current at the sample instant
+    command_A: np.ndarray
+    r: np.ndarray
+    f: np.ndarray
+    switch: np.ndarray
+    events: list
+    saturated: int  #: commands clipped to the driver range (by the controller or the plant)
+
+
+def make_controller(name: str, design: GimcDesign, threshold: float, **switch_kw):
+    """K0, K (plain), GIMC (q always on) or GIMC_detector (switch: the stepper's defaults)."""
+    if name == "K0":
+        return LtiStepper(design, "k0")
+    if name == "K":
+        return LtiStepper(design, "k")
+    if name == "GIMC":
+        return GimcStepper(design, threshold, mode="k")
+    if name == "GIMC_detector":
+        return GimcStepper(design, threshold, mode="auto", **switch_kw)
+    raise ValueError(f"controller {name!r} is not one of {CONTROLLERS}")
+
+
+def simulate(design: GimcDesign, controller: str, scenario: Scenario, threshold: float,
+             latency_s: float = 0.0, noise_std_m: float = 2e-6, seed: int = 1,
+             step_m: float = STEP_M, step_back_s: float | None = None, **switch_kw) -> Trace:
+    """Closed loop: sample, step the controller, queue the command ``latency_s`` later (the
+    timing model of the ROS service), integrate one sample. ``switch_kw`` go to
+    :class:`GimcStepper` (rule, ramp_s, switch_init, ...)."""
+    sim = MaglevSimulator(SimConfig(params=design.params, noise_std_m=noise_std_m, seed=seed))
+    ctl = make_controller(controller, design, threshold, **switch_kw)
+    n = int(round(scenario.duration_s / TS_S))
+    out = {k: np.zeros(n) for k in ("t", "gap", "ref", "cur", "cmd", "r", "f")}
+    sw = np.zeros(n, dtype=bool)
+    faults = sorted(scenario.faults)
+    fi = 0
+    X = design.params.gap_op_m
+    for k in range(n):
+        t = k * TS_S
+        while fi < len(faults) and faults[fi][0] <= t + 1e-12:
+            setattr(sim, faults[fi][1], faults[fi][2])
+            fi += 1
+        ref = step_m if scenario.step_time_s is not None and t >= scenario.step_time_s else 0.0
+        if step_back_s is not None and t >= step_back_s:
+            ref = 0.0
+        res = ctl.step(sim.measure(), ref)
+        sim.command(res.current_A, latency_s)
+        out["t"][k] = t
+        out["gap"][k] = sim.gap_m
+        out["ref"][k] = X + ref
+        out["cur"][k] = sim.current_A
+        out["cmd"][k] = res.current_A
+        out["r"][k] = getattr(res, "residual_r", 0.0)
+        out["f"][k] = getattr(res, "residual_f", 0.0)
+        sw[k] = res.switch_on
+        sim.advance()
+    return Trace(out["t"], out["gap"], out["ref"], out["cur"], out["cmd"], out["r"], out["f"], sw,
+                 list(sim.events), sim.saturated_commands + ctl.saturated)
+
+
+def metrics(tr: Trace, scenario: Scenario, step_m: float = STEP_M) -> dict:
+    """Step-response and stability metrics on the evaluation window (2 % settling band)."""
+    w = tr.t_s >= scenario.window_start_s - 1e-12
+    t = tr.t_s[w] - scenario.window_start_s
+    err = tr.gap_m[w] - tr.ref_m[w]
+    touched = [e for e in tr.events if e.kind in ("touch", "drop")]
+    tail = t >= t[-1] - 0.3
+    final_rms = float(np.sqrt(np.mean(err[tail] ** 2)))
+    final_std = float(np.std(err[tail]))
+    m = {
+        "levitated": bool(not touched and np.max(np.abs(err[tail])) < 0.5e-3),
+        "contact_events": [[e.t_s, e.kind] for e in touched],
+        "iae": float(np.sum(np.abs(err)) * TS_S),
+        "max_abs_deviation_m": float(np.max(np.abs(err))),
+        "final_rms_error_m": final_rms,
+        # sustained oscillation: standard deviation of the error over the last 0.3 s above 10 um
+        # (noise alone gives ~2 um; a constant offset, e.g. from a sensor fault, does not count)
+        "oscillating": bool(final_std > OSCILLATION_RMS_M),
+        "peak_abs_r": float(np.max(np.abs(tr.r))),
+        "switch_times_s": ([0.0] if tr.switch[0] else [])
+        + [float(tr.t_s[i]) for i in np.flatnonzero(np.diff(tr.switch.astype(int)) == 1) + 1],
+        "switches": int(np.sum(np.diff(tr.switch.astype(int)) != 0) + (1 if tr.switch[0] else 0)),
+        "current_min_A": float(np.min(tr.current_A)),
+        "current_max_A": float(np.max(tr.current_A)),
+        "saturated_commands": tr.saturated,
+    }
+    if scenario.step_time_s is not None:
+        # normalised response: 0 at the pre-step set-point, 1 at the new one
+        resp = (tr.gap_m[w] - (tr.ref_m[w][0] - step_m)) / step_m
+        i10 = np.flatnonzero(resp >= 0.1)
+        i90 = np.flatnonzero(resp >= 0.9)
+        m["overshoot_pct"] = float(max(0.0, (np.max(resp) - 1.0) * 100.0))
+        m["rise_time_s"] = float(t[i90[0]] - t[i10[0]]) if len(i10) and len(i90) else None
+        outside = np.flatnonzero(np.abs(resp - 1.0) > 0.02)
+        m["settling_time_s"] = (float(t[outside[-1] + 1]) if len(outside) and outside[-1] + 1 < len(t)
+                                else (0.0 if not len(outside) else None))
+    else:
+        m["overshoot_pct"] = None
+        m["rise_time_s"] = None
+        m["settling_time_s"] = None
+    return m
