@@ -6,9 +6,16 @@ import pytest
 
 from gimc_ros.cli.main import main
 from gimc_ros.control.design import GimcDesign, load_threshold
-from gimc_ros.experiments.studies import (DEFAULT_STRATEGY, HARD_STRATEGY, calibration_study, fault_study,
-                              sweep_study, switching_study, threshold_from_recording)
 from gimc_ros.experiments.scenarios import SCENARIOS
+from gimc_ros.experiments.studies import (
+    DEFAULT_STRATEGY,
+    HARD_STRATEGY,
+    calibration_study,
+    fault_study,
+    sweep_study,
+    switching_study,
+    threshold_from_recording,
+)
 from gimc_ros.sim.closedloop import simulate
 
 

@@ -2,10 +2,19 @@
 import numpy as np
 import pytest
 
-from gimc_ros.experiments.calibration import calibrate
-from gimc_ros.control.design import (GimcDesign, _closed_loop_a, discretize_controller, discretize_plant,
-                             load_artefact, load_latency_budget, load_threshold, report, synthesize_all)
+from gimc_ros.control.design import (
+    GimcDesign,
+    _closed_loop_a,
+    discretize_controller,
+    discretize_plant,
+    load_artefact,
+    load_latency_budget,
+    load_threshold,
+    report,
+    synthesize_all,
+)
 from gimc_ros.control.synthesis import WEIGHTS_K0, SynthesisTimeout, generalized_plant, hinfsyn_bounded
+from gimc_ros.experiments.calibration import calibrate
 
 W = np.logspace(-1, np.log10(np.pi * 1000 * 0.99), 400)
 

@@ -202,8 +202,7 @@ def test_invalid_parameters_refused_with_reason_and_old_value_kept(nodes, probe)
     """Every parameter of both nodes against the whole matrix of bad values, through the real
     SetParameters service; each refusal names the value and the allowed range, and a get
     afterwards shows the old value. Read-only ones are refused as read-only."""
-    from gimc_ros.ros.specs import controller_specs
-    from gimc_ros.ros.specs import plant_specs
+    from gimc_ros.ros.specs import controller_specs, plant_specs
 
     start_pair(nodes)
     probe.wait_sim(0.2, timeout=60, procs=nodes)
@@ -251,23 +250,36 @@ def test_invalid_parameters_refused_with_reason_and_old_value_kept(nodes, probe)
     nodes.alive()
 
 
-def test_params_files_load_through_the_real_nodes(nodes, probe, tmp_path):
-    plant_yaml = yaml.safe_load((ROOT / "params/plant_sim.yaml").read_text())["plant_sim"]["ros__parameters"]
-    ctl_yaml = yaml.safe_load((ROOT / "params/controller.yaml").read_text())["controller"]["ros__parameters"]
-    # a modified copy too, so that the values provably come from the file
+def test_params_files_apply_in_any_namespace(nodes, probe, tmp_path):
+    """The shipped params files (keyed '/**') apply to a rig started under -r __ns:=/rig2, and a
+    modified copy proves the values come from the file; the rig levitates there."""
+    plant_yaml = yaml.safe_load((ROOT / "params/plant_sim.yaml").read_text())["/**"]["ros__parameters"]
+    ctl_yaml = yaml.safe_load((ROOT / "params/controller.yaml").read_text())["/**"]["ros__parameters"]
     mod = dict(plant_yaml, timing="lockstep", seed=7, noise_std_m=3e-6, lockstep_latency_s=0.0003,
                true_state_every=5)
     f = tmp_path / "plant.yaml"
-    f.write_text(yaml.safe_dump({"plant_sim": {"ros__parameters": mod}}))
-    nodes.start("plant", "--params-file", str(f))
-    nodes.start("controller", "--params-file", str(ROOT / "params/controller.yaml"))
-    got = probe.s.get_params("/plant_sim", sorted(mod), timeout=20)
+    f.write_text(yaml.safe_dump({"/**": {"ros__parameters": mod}}))
+    ns = ("-r", "__ns:=/rig2")
+    nodes.start("plant", *ns, "--params-file", str(f))
+    nodes.start("controller", *ns, "--params-file", str(ROOT / "params/controller.yaml"))
+    got = probe.s.get_params("/rig2/plant_sim", sorted(mod), timeout=20)
     assert got == mod
-    got = probe.s.get_params("/controller", sorted(ctl_yaml) + ["threshold"], timeout=20)
+    got = probe.s.get_params("/rig2/controller", sorted(ctl_yaml) + ["threshold"], timeout=20)
     assert {k: got[k] for k in ctl_yaml} == ctl_yaml
     assert got["threshold"] == pytest.approx(load_threshold())
-    probe.wait_sim(1.0, timeout=60, procs=nodes)
-    assert_levitated(probe)
+    # nothing of the rig is on the root namespace: the probe's relative topics stay silent, and
+    # the rig's own diagnostics show it levitating at 1 s of simulated time and beyond
+    end = time.monotonic() + 60
+    while True:
+        nodes.alive()
+        with probe.lock:
+            d = [v for _, v in probe.diag.get("/rig2/plant_sim", [])]
+        if d and d[-1]["t_sim_s"] > 1.0:
+            break
+        assert time.monotonic() < end, "rig2's plant did not reach t_sim = 1 s"
+        time.sleep(0.1)
+    assert abs(d[-1]["gap_m"] - X) < 0.5e-3 and d[-1]["contact"] == "none", d[-1]
+    assert not probe.states, "rig2 published on the root namespace"
 
 
 # ------------------------------------------------------------------------------------ (e)

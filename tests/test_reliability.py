@@ -9,7 +9,6 @@ import signal
 import time
 
 import numpy as np
-
 from test_nodes_e2e import X, assert_levitated, last_diag
 
 REALTIME = ("-p", "timing:=realtime", "-p", "true_state_every:=5")

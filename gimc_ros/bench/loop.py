@@ -35,7 +35,6 @@ import numpy as np
 
 from ..ros.session import ros_env
 
-
 #: SCHED_FIFO priority asked for by our nodes (refused gracefully, and logged, without the right);
 #: $GIMC_BENCH_RT_PRIORITY overrides it (0 = normal scheduling)
 RT_PRIORITY = int(os.environ.get("GIMC_BENCH_RT_PRIORITY", "20"))

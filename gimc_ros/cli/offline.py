@@ -10,8 +10,8 @@ from ..experiments.tables import fmt, scenario_table
 
 
 def cmd_design(args) -> int:
-    from ..experiments.calibration import calibrate
     from ..control.design import ARTEFACT, GimcDesign, report, save_artefact, synthesize_all
+    from ..experiments.calibration import calibrate
 
     designs = synthesize_all(timeout_s=args.timeout)
     rep = report(designs)
@@ -70,8 +70,8 @@ def cmd_sim(args) -> int:
 
 
 def cmd_latency(args) -> int:
-    from ..experiments.calibration import add_stability_rows, k0_latency_rows, latency_budget
     from ..control.design import GimcDesign, load_threshold
+    from ..experiments.calibration import add_stability_rows, k0_latency_rows, latency_budget
 
     d = GimcDesign.build()
     rows = add_stability_rows(d, k0_latency_rows(d), load_threshold())

@@ -158,8 +158,24 @@ def _cmd_demo(args) -> int:
     return run_demo(args)
 
 
+def _cmd_docs(args) -> int:
+    from ..ros.docgen import write_or_check
+
+    stale = write_or_check(args.check)
+    for p in stale:
+        print(f"{'stale' if args.check else 'wrote'} {p}")
+    if args.check and stale:
+        print("gimc docs --check: generated files differ from the specs; run `gimc docs`", file=sys.stderr)
+        return 1
+    return 0
+
+
 def add_subcommands(subparsers) -> None:
-    """Register demo, param, echo, record and monitor on an argparse ``subparsers`` object."""
+    """Register demo, param, echo, record, monitor and docs on an argparse ``subparsers`` object."""
+    p = subparsers.add_parser("docs", help="write params/*.yaml, docs/parameters.md and docs/topics.md "
+                              "from the parameter specs and the topic table")
+    p.add_argument("--check", action="store_true", help="only check; exit 1 if a file has drifted")
+    p.set_defaults(func=_cmd_docs)
 
     def common(p):
         p.add_argument("--domain", type=int, default=None,

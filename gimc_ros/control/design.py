@@ -25,9 +25,8 @@ from pathlib import Path
 import control as ct
 import numpy as np
 
+from .factorization import DSS, OBSERVER_POLES_RAD_S, detector_filter, place_observer_gain, plant_observer_gain, youla_q
 from .margins import margins
-from .factorization import (DSS, OBSERVER_POLES_RAD_S, detector_filter, place_observer_gain,
-                            plant_observer_gain, youla_q)
 from .plant import NOMINAL, TS_S, MaglevParams, linear_model
 from .synthesis import WEIGHTS_K, WEIGHTS_K0, Weights, residualize_fast, synthesize
 
@@ -112,7 +111,7 @@ class GimcDesign:
 
     @classmethod
     def build(cls, designs: dict | None = None, p: MaglevParams = NOMINAL, dt: float = TS_S,
-              k0_poles_z=None) -> "GimcDesign":
+              k0_poles_z=None) -> GimcDesign:
         """From the artefact (default) or fresh ``designs``. ``k0_poles_z``: place eig(A_k + L_k C_k)
         there instead of the default L_k = 0 (valid because K0 is stable)."""
         designs = designs or load_artefact()

@@ -38,8 +38,8 @@ import math
 import numpy as np
 
 from .design import GimcDesign
-from .factorization import DSS
 from .detector import Switch
+from .factorization import DSS
 
 MODES = ("auto", "k0", "k")
 #: what a switch-on does to the states: 'running' (nothing: Q has run all along, the paper's
@@ -241,7 +241,7 @@ class GimcStepper:
         """Copy of the state vector [x_k, x_o, x_q, x_h]."""
         return self._v[self._cur][: self.n].copy()
 
-    def linear_map(self, g: float) -> "DSS":
+    def linear_map(self, g: float) -> DSS:
         """The stepper's own matrices as one LTI system [y, r_ref] -> [u, f] with the switch held
         at gain ``g`` (0: K0, 1: K) and no current limit: what the tests check against (2)."""
         n, iy, ir, iu = self.n, self._iy, self._ir, self._iu

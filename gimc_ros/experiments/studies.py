@@ -11,10 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .calibration import MARGIN
 from ..control.design import GimcDesign, load_artefact, load_threshold
 from ..control.plant import PERTURBED_DELAY_S, PERTURBED_MASS_KG, STABILITY_DELAY_S, TS_S
 from ..sim.closedloop import Scenario, metrics, simulate
+from .calibration import MARGIN
 from .scenarios import SCENARIOS, run_scenarios
 from .tables import fmt, scenario_table
 

@@ -10,16 +10,16 @@ import array
 import math
 from dataclasses import dataclass, field
 
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 
 
 @dataclass
 class ParamSpec:
     """One declared parameter. ``kind``: 'float', 'int', 'str' or 'bool'. ``lo``/``hi`` give the
-    FloatingPointRange/IntegerRange (closed); ``lo_open`` makes the lower bound exclusive
-    (checked by the validator, not expressible in a ROS range). ``choices`` for strings."""
+    FloatingPointRange/IntegerRange (closed); ``lo_open`` makes the lower bound exclusive (the
+    descriptor's range then starts at the next double). ``choices`` for strings."""
 
     name: str
     default: object
@@ -38,7 +38,9 @@ class ParamSpec:
         d.type = {"float": Parameter.Type.DOUBLE, "int": Parameter.Type.INTEGER,
                   "str": Parameter.Type.STRING, "bool": Parameter.Type.BOOL}[self.kind].value
         if self.kind == "float" and self.lo is not None:
-            d.floating_point_range = [FloatingPointRange(from_value=float(self.lo),
+            # an open lower bound is the next double above it: the closed range is then exact
+            lo = math.nextafter(float(self.lo), math.inf) if self.lo_open else float(self.lo)
+            d.floating_point_range = [FloatingPointRange(from_value=lo,
                                                          to_value=float(self.hi), step=0.0)]
         if self.kind == "int" and self.lo is not None:
             d.integer_range = [IntegerRange(from_value=int(self.lo), to_value=int(self.hi), step=1)]
@@ -49,14 +51,16 @@ class ParamSpec:
         return d
 
     def allowed(self) -> str:
+        """What is accepted, in words: 'a finite float in (0, 0.01] m', 'an int in [0, 99]'."""
         if self.choices:
             return "one of " + ", ".join(repr(c) for c in self.choices)
         if self.lo is None:
             return f"a {self.kind}"
         lb = "(" if self.lo_open else "["
         u = f" {self.unit}" if self.unit else ""
-        what = "a finite float" if self.kind == "float" else f"an {self.kind}"
-        return f"{what} in {lb}{self.lo:g}, {self.hi:g}]{u}"
+        if self.kind == "int":
+            return f"an int in {lb}{int(self.lo)}, {int(self.hi)}]{u}"
+        return f"a finite float in {lb}{self.lo:g}, {self.hi:g}]{u}"
 
     def check(self, value) -> str | None:
         """None if ``value`` (a Python value) is acceptable, else the reason for refusal."""

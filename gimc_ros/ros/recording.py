@@ -31,8 +31,6 @@ from pathlib import Path
 
 import numpy as np
 
-from .topics import TOPICS
-
 
 def typestore():
     from rosbags.typesys import Stores, get_typestore

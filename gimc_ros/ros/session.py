@@ -18,6 +18,7 @@ from .qos import qos_for, topic_type
 
 
 def ros_env(domain: int | None = None, base: dict | None = None) -> dict:
+    """The environment for a ROS process: LOCALHOST discovery unless set, the domain if given."""
     env = dict(os.environ if base is None else base)
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     if domain is not None:
@@ -96,7 +97,7 @@ class RosSession:
         while True:
             done = threading.Event()
             fut = cli.call_async(request)
-            fut.add_done_callback(lambda f: done.set())
+            fut.add_done_callback(lambda f, done=done: done.set())
             left = end - time.monotonic()
             if done.wait(max(0.05, min(attempt, left))):
                 return fut.result()
@@ -200,57 +201,15 @@ def diag_values(status) -> dict:
     return out
 
 
-def parse_value(text: str, ptype: int | None = None):
-    """Turn the command-line ``text`` into a Python value of parameter type ``ptype``
-    (rcl_interfaces ParameterType), or guess (bool, int, float, str) when unknown."""
-    low = text.strip().lower()
-    if ptype == 1:  # BOOL
-        if low in ("true", "1", "yes", "on"):
-            return True
-        if low in ("false", "0", "no", "off"):
-            return False
-        return text
-    if ptype == 2:  # INTEGER
-        try:
-            return int(text)
-        except ValueError:
-            return text
-    if ptype == 3:  # DOUBLE
-        try:
-            return float(text)
-        except ValueError:
-            return text
-    if ptype == 4:  # STRING
-        return text
-    if low in ("true", "false"):
-        return low == "true"
-    for conv in (int, float):
-        try:
-            return conv(text)
-        except ValueError:
-            pass
-    return text
-
-
-def diag_values(status) -> dict:
-    """A DiagnosticStatus's key/values as numbers or bools where they parse."""
-    out = {}
-    for kv in status.values:
-        v = kv.value
-        try:
-            out[kv.key] = float(v) if v not in ("True", "False") else v == "True"
-        except ValueError:
-            out[kv.key] = v
-    return out
-
-
 def start_node(module: str, env: dict, log_path: Path | None, args: list[str] = ()) -> subprocess.Popen:
+    """``python -m module args`` in its own process group, output to ``log_path``."""
     out = open(log_path, "w") if log_path else subprocess.DEVNULL
     return subprocess.Popen([sys.executable, "-m", module, *args], env=env, stdout=out,
                             stderr=subprocess.STDOUT, start_new_session=True)
 
 
 def stop_node(p: subprocess.Popen, timeout: float = 5.0) -> int | None:
+    """SIGINT to the group, SIGKILL after ``timeout``; the exit code."""
     if p.poll() is None:
         try:
             os.killpg(p.pid, signal.SIGINT)
