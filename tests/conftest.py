@@ -126,6 +126,7 @@ class Probe:
         self.s = session
         self.lock = threading.Lock()
         self.stamp0 = None
+        self._early = []  # true_state received before the 'start' event: (stamp_ns, gap, vel, current)
         self.states = []  # (t_sim, gap, vel, current)
         self.events = []
         self.active = []  # (t_sim at reception, name)
@@ -134,6 +135,12 @@ class Probe:
         session.subscribe("events", self._event)
         session.subscribe("active_controller", self._active)
         session.subscribe("/diagnostics", self._diag)
+        # a raw gap reader: counts as a gap subscriber for the plant's wait_for_subscribers
+        from sensor_msgs.msg import Range
+
+        from gimc_ros.ros.qos import SENSOR_QOS
+
+        session.node.create_subscription(Range, "gap", lambda b: None, SENSOR_QOS, raw=True)
 
     @property
     def t_sim(self) -> float:
@@ -141,18 +148,22 @@ class Probe:
             return self.states[-1][0] if self.states else -math.inf
 
     def _state(self, m):
-        if self.stamp0 is None:
-            return
         st = m.header.stamp
-        t = (st.sec * 1_000_000_000 + st.nanosec - self.stamp0) * 1e-9
+        ns = st.sec * 1_000_000_000 + st.nanosec
         with self.lock:
-            self.states.append((t, m.position[0], m.velocity[0], m.effort[0]))
+            if self.stamp0 is None:  # the reliable 'start' event may match later than true_state
+                self._early.append((ns, m.position[0], m.velocity[0], m.effort[0]))
+                return
+            self.states.append(((ns - self.stamp0) * 1e-9, m.position[0], m.velocity[0], m.effort[0]))
 
     def _event(self, m):
         e = json.loads(m.data)
-        if e.get("kind") == "start":
-            self.stamp0 = int(e["stamp0_ns"])
         with self.lock:
+            if e.get("kind") == "start":
+                self.stamp0 = int(e["stamp0_ns"])
+                early = [((ns - self.stamp0) * 1e-9, *rest) for ns, *rest in self._early if ns >= self.stamp0]
+                self.states[:0] = early
+                self._early = []
             self.events.append(e)
 
     def _active(self, m):

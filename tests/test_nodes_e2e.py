@@ -16,7 +16,9 @@ from gimc_ros.control.design import load_threshold
 
 X = 5e-3
 ROOT = Path(__file__).resolve().parents[1]
-LOCKSTEP = ("-p", "timing:=lockstep", "-p", "true_state_every:=5")
+#: lockstep runs as fast as the round trip: the plant also waits for the probe (a second gap
+#: subscriber), so the probe is matched before sample 0 and sees the whole run
+LOCKSTEP = ("-p", "timing:=lockstep", "-p", "true_state_every:=5", "-p", "wait_for_subscribers:=2")
 
 
 def start_pair(nodes, plant_args=LOCKSTEP, ctl_args=(), executor="events"):
@@ -64,8 +66,11 @@ def test_nominal_lockstep_levitates_without_switching(nodes, probe):
     probe.wait_sim(4.0, timeout=60, procs=nodes)
     dev = assert_levitated(probe)
     assert dev < 0.1e-3  # nominal, at rest: tens of micrometres at most
+    # active_controller is transient local: its latest value reaches the probe once matched
+    # (lockstep may finish 4 s of simulation before the reliable reader has matched)
+    assert probe.s.wait_for(lambda: probe.active, 20.0), "no active_controller"
     names = [n for _, n in probe.active]
-    assert names and set(names) == {"K0"}, f"active controller changed: {probe.active}"
+    assert set(names) == {"K0"}, f"active controller changed: {probe.active}"
     _, c = last_diag(probe, "/controller", "switches")
     assert c["switches"] == 0 and c["switch_on"] is False
     _, p = last_diag(probe, "/plant_sim", "timeouts")

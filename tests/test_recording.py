@@ -60,7 +60,10 @@ def test_record_30s_run_every_published_sample_in_the_bag(nodes, ros_domain, tmp
     plant_st = json.loads(st["plant"].read_text())
     ctl_st = json.loads(st["controller"].read_text())
     rec_st = json.loads(st["recorder"].read_text())
-    assert plant_st["published"] == plant_st["expected"] == int(RUN_S * 1000)
+    # --duration asks for RUN_S * 1000 samples: all were published; the wall-clock schedule they
+    # came from spans them plus the samples a stall skipped, which the bag's receive times show
+    assert plant_st["published"] == plant_st["scheduled"] == int(RUN_S * 1000)
+    skipped = plant_st["stall_skipped_samples"]
 
     # the file is an ordinary rosbag2 bag: metadata.yaml + one .mcap, counts in the metadata
     meta = yaml.safe_load((bag_dir / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
@@ -94,8 +97,10 @@ def test_record_30s_run_every_published_sample_in_the_bag(nodes, ros_domain, tmp
     assert any(e.get("kind") == "param" and e.get("name") == "delay_s" for e in events)
     assert [m.data for m in bag.messages[bag.topic("active_controller")]][-2:] in (["K", "SAFE"], ["K"])
     assert bag.counts[bag.topic("/diagnostics")] >= 2 * RUN_S * 0.8  # two nodes at 1 Hz
+    span_s = (gs[-1] - gs[0]) * 1e-9  # stamps: the schedule, skips included
+    assert math.isclose(span_s, (plant_st["published"] - 1 + skipped) * 1e-3, abs_tol=1e-6), (span_s, skipped)
     assert math.isclose((bag.log_ns[bag.topic("gap")][-1] - bag.log_ns[bag.topic("gap")][0]) * 1e-9,
-                        RUN_S, abs_tol=1.0)
+                        span_s, abs_tol=1.0)
 
 
 def test_recorder_refuses_bad_arguments_clearly(ros_domain, tmp_path):

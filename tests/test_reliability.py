@@ -141,7 +141,8 @@ def test_bad_measurements_are_held_counted_and_reported(nodes, probe):
     cmds = []
     probe.s.subscribe("coil_current", lambda m: cmds.append(m.effort[0]))  # best effort, like the plant
     pub = probe.s.node.create_publisher(Range, "gap", SENSOR_QOS)
-    _wait(lambda: pub.get_subscription_count() > 0, 30, "the controller's gap subscription")
+    # the probe's own raw gap reader is one subscriber; the controller is the second
+    _wait(lambda: pub.get_subscription_count() > 1, 30, "the controller's gap subscription")
     time.sleep(0.5)
     seq = [X] * 20 + [float("nan"), float("inf"), -float("inf"), -1.0, 1.0] + [X] * 20
     for k, gap in enumerate(seq):
@@ -150,7 +151,7 @@ def test_bad_measurements_are_held_counted_and_reported(nodes, probe):
         m.range = gap
         pub.publish(m)
         time.sleep(0.01)
-    _wait(lambda: len(cmds) >= len(seq) - 2, 10, "the controller's answers")
+    _wait(lambda: len(cmds) >= len(seq) - 2, 10, f"the controller's answers (have {len(cmds)})")
     d = _wait(lambda: (lambda v: v if v["bad_measurements"] >= 5 else None)(
         last_diag(probe, "/controller", "bad_measurements")[1]), 10, "bad_measurements on /diagnostics")
     assert d["bad_measurements"] == 5

@@ -1,23 +1,24 @@
-"""``gimc bench``: the 1 kHz loop of the real nodes against a plain-rclpy baseline, same probes.
+"""``gimc bench``: the 1 kHz loop of the real nodes, stage by stage, against the machine's floor.
 
-For each implementation ("ours": ``plant_sim_node`` + ``controller_node``; "baseline":
-:mod:`gimc_ros.bench_baseline`) the two nodes run as separate processes over real DDS (LOCALHOST
-discovery, a domain of their own) for ``--duration`` seconds at ``--rate`` Hz, one after the
-other, and each writes its probes at exit:
+"ours" (``plant_sim_node`` + ``controller_node``), "floor" (two C processes on rcl doing only a
+1 kHz ping-pong with the same wheels, Fast DDS and QoS: ``../shared/floor/run.sh`` when present,
+or ``--floor PATH``) and "baseline" (:mod:`gimc_ros.bench.baseline`, a plain-rclpy pair) run one
+after the other, each as two processes over real DDS (LOCALHOST discovery, a domain of their own).
 
-* plant: the lateness of every tick against the ideal schedule t0 + k Ts (period error), and the
-  latency from each measurement's stamp to the arrival of the command answering it;
-* controller: the compute time of every control step.
+Per sample k, from the nodes' ``--stats-out`` probes (aligned by the measurement's stamp):
 
-CPU time and peak RSS of each process come from ``os.wait4``. The probes are not identical in
-one respect, and it favours the baseline: our plant measures latency and lateness from the
-*scheduled* instant t0 + k Ts, the baseline from the moment its timer callback runs (it
-stamps each measurement then, as its users do), so its own lateness is not in its latency. A deadline is *missed* when a tick
-starts more than half a period late. Figures are reported as p50 / p99 / p99.9 / max and as
-ratios ours / baseline; on these shared 2-core machines ratios from one run are what counts.
+* ``wake_late``: how late the plant's tick left its sleep (the loop's wake-up lateness);
+* ``gap_publish``: the plant's publish call; ``to_controller``: from the end of that call to the
+  controller's take (DDS transit + the controller's wake-up);
+* ``unpack``, ``step``, ``command_publish``: the controller's take -> publish path
+  (``monitor_publish``, after the command, is reported but is not on the path);
+* ``to_plant``: from the end of the command's publish to the plant's take;
+* ``apply``: unpack + queue in the simulator;
+* ``latency``: sample instant t_k -> command applied (the sum, measured directly).
 
-At rates above 1 kHz (``--sweep``) the plant still advances one 1 ms sample per tick, so the
-simulation runs faster than real time: the figures are about the loop's timing only.
+A deadline is *missed* when a tick leaves its sleep more than half a period late. CPU time and peak
+RSS of each process come from ``os.wait4``. Machines are noisy: compare with the floor run in the
+same minutes, never with figures from another day.
 """
 from __future__ import annotations
 
@@ -34,6 +35,11 @@ from pathlib import Path
 import numpy as np
 
 from ..ros.session import ros_env
+from ..sim.realtime import percentiles_us
+
+STAGES = ("wake_late", "gap_publish", "to_controller", "unpack", "step", "command_publish",
+          "to_plant", "apply", "latency", "monitor_publish")
+DEFAULT_FLOOR = Path(__file__).resolve().parents[3] / "shared" / "floor" / "run.sh"
 
 #: SCHED_FIFO priority asked for by our nodes (refused gracefully, and logged, without the right);
 #: $GIMC_BENCH_RT_PRIORITY overrides it (0 = normal scheduling)
@@ -88,16 +94,10 @@ class _Proc:
         return {"cpu_s": cpu, "cpu_pct": 100.0 * cpu / self.wall, "peak_rss_mb": ru.ru_maxrss / 1024.0}
 
 
-def _pct(a, qs=(50, 99, 99.9)) -> dict:
-    a = np.asarray(a, dtype=float)
-    a = a[np.isfinite(a)]
-    if not a.size:
-        return {**{_key(q): None for q in qs}, "max": None}
-    return {**{_key(q): float(np.percentile(a, q)) for q in qs}, "max": float(a.max())}
-
-
-def _key(q) -> str:
-    return "p" + str(q).replace(".", "")
+def _pct(a_us, qs=(50, 99, 99.9)) -> dict:
+    """p50/p99/p99.9/max of microsecond values (NaN ignored; None when empty, for JSON)."""
+    d = percentiles_us(np.asarray(a_us, dtype=float) * 1e3, qs)
+    return {k: (None if v != v else v) for k, v in d.items()}
 
 
 def run_one(kind: str, duration: float, rate: float, domain: int, hog: bool = False) -> dict:
@@ -130,10 +130,10 @@ def run_one(kind: str, duration: float, rate: float, domain: int, hog: bool = Fa
     answered = int(np.isfinite(lat).sum())
     res = {
         "samples": int(p["published"]),
-        "expected_samples": int(p.get("expected", p["published"])),
+        "expected_samples": int(p.get("scheduled", p["published"])),
         "answered": answered,
         "missed_deadlines": int(np.sum(late > period_ns / 2)),
-        "missed_samples": int(p.get("expected", p["published"]) - p["published"]) + int(len(lat) - answered),
+        "missed_samples": int(p.get("scheduled", p["published"]) - p["published"]) + int(len(lat) - answered),
         "period_error_us": _pct(np.abs(late) / 1e3, (50, 99)),
         "latency_us": _pct(lat / 1e3),
         "same_sample_share": float(np.mean(lat[np.isfinite(lat)] < period_ns)) if answered else 0.0,
@@ -144,8 +144,45 @@ def run_one(kind: str, duration: float, rate: float, domain: int, hog: bool = Fa
         "controller": ctl.resources(),
         "ball": {"gap_m": p.get("gap_m"), "contact": p.get("contact")},
     }
+    if kind == "ours":
+        res["stages_us"] = {k: _pct(v) for k, v in breakdown(p, c).items()}
+        res["latency_us"] = _pct((lat + np.asarray(p["command_apply_ns"], dtype=float)) / 1e3)
     res["_series"] = {"late_us": (late / 1e3).tolist(), "latency_us": (lat / 1e3).tolist()}
     return res
+
+
+def breakdown(p: dict, c: dict) -> dict:
+    """Per-stage times (us) of every answered sample, from the plant's and the controller's probes."""
+    P = float(p["period_ns"])
+    slot = np.asarray(p["slot"], dtype=float)
+    n = len(slot)
+    cs = np.round((np.asarray(c["stamp_rel_ns"], dtype=float) + (c["stamp_base_ns"] - p["stamp0_ns"])) / P)
+    kc = np.searchsorted(slot, cs)  # the plant sample each measurement belongs to
+    ok = (kc < n) & (slot[np.minimum(kc, n - 1)] == cs)
+    kc = kc[ok]
+    pa = {k: np.asarray(p[key], dtype=float)[kc] for k, key in (
+        ("late", "tick_lateness_ns"), ("pub", "gap_publish_ns"), ("lat", "latency_ns"), ("apply", "command_apply_ns"))}
+    ca = {k: np.asarray(c[key], dtype=float)[ok] for k, key in (
+        ("rx", "rx_latency_ns"), ("unpack", "unpack_ns"), ("step", "step_ns"), ("pub", "command_publish_ns"),
+        ("mon", "monitor_publish_ns"))}
+    ctl = ca["unpack"] + ca["step"] + ca["pub"]
+    return {k: v / 1e3 for k, v in {
+        "wake_late": pa["late"], "gap_publish": pa["pub"], "to_controller": ca["rx"] - pa["late"] - pa["pub"],
+        "unpack": ca["unpack"], "step": ca["step"], "command_publish": ca["pub"], "to_plant": pa["lat"] - ca["rx"] - ctl,
+        "apply": pa["apply"], "latency": pa["lat"] + pa["apply"], "monitor_publish": ca["mon"]}.items()}
+
+
+def run_floor(script: Path, duration: float, rate: float, domain: int) -> dict | None:
+    """The C floor (``run.sh VENV SECONDS RATE``): its JSON line, or None if it is not there."""
+    if not script.is_file():
+        return None
+    env = ros_env(domain)
+    r = subprocess.run(["bash", str(script), sys.prefix, str(int(duration)), str(int(rate))], env=env,
+                       capture_output=True, text=True, timeout=duration * 3 + 120)
+    lines = [ln for ln in r.stdout.splitlines() if ln.startswith("{")]
+    if r.returncode != 0 or not lines:
+        raise RuntimeError(f"floor run failed ({r.returncode}): {r.stderr[-2000:]}")
+    return json.loads(lines[-1])
 
 
 def machine() -> dict:
@@ -171,24 +208,30 @@ class Hog:
         self.p.wait()
 
 
-def bench(duration: float, rate: float, hog: bool, domain: int, out: Path | None) -> dict:
+def bench(duration: float, rate: float, hog: bool, domain: int, out: Path | None,
+          floor: Path = DEFAULT_FLOOR, baseline: bool = True) -> dict:
     h = Hog() if hog else None
     try:
         ours = run_one("ours", duration, rate, domain)
-        base = run_one("baseline", duration, rate, domain + 1)
+        fl = run_floor(floor, duration, rate, domain + 2)
+        base = run_one("baseline", duration, rate, domain + 1) if baseline else None
     finally:
         if h:
             h.stop()
-    ratio = {}
-    for k in ("latency_us", "period_error_us", "step_us"):
-        ratio[k] = {q: (ours[k][q] / base[k][q] if ours[k][q] and base[k][q] else None) for q in ours[k]}
     res = {"rate_hz": rate, "duration_s": duration, "hog": hog, "machine": machine(),
-           "ours": ours, "baseline": base, "ratio_ours_over_baseline": ratio}
+           "ours": ours, "floor": fl, "baseline": base}
+    if fl is not None:
+        res["ratio_ours_over_floor"] = {q: ours["latency_us"][q] / fl["rtt_us"][q] for q in ("p50", "p99", "p999")
+                                        if ours["latency_us"][q] and fl["rtt_us"].get(q)}
+    if base is not None:
+        res["ratio_ours_over_baseline"] = {k: {q: (ours[k][q] / base[k][q] if ours[k][q] and base[k][q] else None)
+                                               for q in ours[k]} for k in ("latency_us", "period_error_us", "step_us")}
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         _plots(res, out)
     for r in (ours, base):
-        r.pop("_series", None)
+        if r is not None:
+            r.pop("_series", None)
     if out is not None:
         (out / "bench.json").write_text(json.dumps(res, indent=2))
     return res
@@ -214,6 +257,8 @@ def _plots(res: dict, out: Path) -> None:
 
     fig, ax = plt.subplots(1, 2, figsize=(12, 4.5))
     for name in ("ours", "baseline"):
+        if res[name] is None:
+            continue
         s = res[name]["_series"]
         lat = np.asarray(s["latency_us"], dtype=float)
         lat = lat[np.isfinite(lat)]

@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from ..bench.loop import DEFAULT_FLOOR
 from ..experiments.tables import fmt
 
 
@@ -26,31 +27,40 @@ def cmd_bench(args) -> int:
             held = [r["rate_hz"] for r in rows if r["holds"]]
             print(f"highest rate that holds (< 0.1 % missed): {max(held) if held else None} Hz")
         return 0
-    res = bench(args.duration, args.rate, args.hog, args.domain, out)
+    res = bench(args.duration, args.rate, args.hog, args.domain, out, Path(args.floor), not args.no_baseline)
     if args.json:
         print(json.dumps(res, indent=2))
         return 0
-    m = res["machine"]
-    print(f"{res['rate_hz']:.0f} Hz for {res['duration_s']:.0f} s{' with a CPU hog' if res['hog'] else ''}; "
-          f"{m['cores']} cores, Linux {m['kernel']}, Python {m['python']}, rclpy {m['rclpy']}, {m['rmw']}")
-    rows = [("samples published / expected", lambda r: f"{r['samples']} / {r['expected_samples']}"),
-            ("answered", lambda r: str(r["answered"])),
-            ("missed deadlines (> Ts/2 late)", lambda r: str(r["missed_deadlines"])),
-            ("period error p50/p99/max us", lambda r: "/".join(fmt(r["period_error_us"][k]) for k in ("p50", "p99", "max"))),
-            ("latency p50/p99/p99.9/max us", lambda r: "/".join(fmt(r["latency_us"][k]) for k in ("p50", "p99", "p999", "max"))),
-            ("command within the same sample", lambda r: f"{100 * r['same_sample_share']:.2f} %"),
-            ("step p50/p99 us", lambda r: "/".join(fmt(r["step_us"][k]) for k in ("p50", "p99"))),
-            ("plant CPU % / peak RSS MB", lambda r: f"{r['plant']['cpu_pct']:.0f} / {r['plant']['peak_rss_mb']:.0f}"),
-            ("controller CPU % / peak RSS MB", lambda r: f"{r['controller']['cpu_pct']:.0f} / {r['controller']['peak_rss_mb']:.0f}")]
-    print(f"{'':34s} {'ours':>28s} {'baseline':>28s}")
-    for lab, f in rows:
-        print(f"{lab:34s} {f(res['ours']):>28s} {f(res['baseline']):>28s}")
-    rat = res["ratio_ours_over_baseline"]
-    print("ratio ours/baseline: latency p50 {} p99 {} p99.9 {}; period error p99 {}; step p99 {}".format(
-        *(fmt(x) for x in (rat["latency_us"]["p50"], rat["latency_us"]["p99"], rat["latency_us"]["p999"],
-                            rat["period_error_us"]["p99"], rat["step_us"]["p99"]))))
+    print_report(res)
     print(f"wrote {out}/bench.json and plots")
     return 0
+
+
+def print_report(res: dict) -> None:
+    """The bench's tables: the stage breakdown, then ours against the floor and the baseline."""
+    m, o = res["machine"], res["ours"]
+    print(f"{res['rate_hz']:.0f} Hz for {res['duration_s']:.0f} s{' with a CPU hog' if res['hog'] else ''}; "
+          f"{m['cores']} cores, Linux {m['kernel']}, Python {m['python']}, rclpy {m['rclpy']}, {m['rmw']}")
+    print(f"{'stage (us)':26s} {'p50':>8s} {'p99':>8s} {'p99.9':>8s} {'max':>9s}")
+    for k, v in o["stages_us"].items():
+        print(f"{k:26s} " + " ".join(f"{fmt(v[q], '.1f'):>8s}" for q in ("p50", "p99", "p999")) + f" {fmt(v['max'], '.1f'):>9s}")
+    fl = res.get("floor")
+    if fl:
+        r = fl["rtt_us"]
+        print(f"floor (C ping-pong) rtt    {r['p50']:8.1f} {r['p99']:8.1f} {r['p999']:8.1f} {r['max']:9.1f}"
+              f"   missed deadlines {fl['missed_deadlines']}")
+        rat = res["ratio_ours_over_floor"]
+        print("ours / floor: " + ", ".join(f"{q} {v:.2f}" for q, v in rat.items()))
+    rows = [("samples published / scheduled", lambda r: f"{r['samples']} / {r['expected_samples']}"),
+            ("missed deadlines (> Ts/2 late)", lambda r: str(r["missed_deadlines"])),
+            ("latency p50/p99/p99.9 us", lambda r: "/".join(fmt(r["latency_us"][k], ".0f") for k in ("p50", "p99", "p999"))),
+            ("command within its sample", lambda r: f"{100 * r['same_sample_share']:.2f} %"),
+            ("plant CPU % / peak RSS MB", lambda r: f"{r['plant']['cpu_pct']:.0f} / {r['plant']['peak_rss_mb']:.0f}"),
+            ("controller CPU % / RSS MB", lambda r: f"{r['controller']['cpu_pct']:.0f} / {r['controller']['peak_rss_mb']:.0f}")]
+    base = res.get("baseline")
+    print(f"{'':32s} {'ours':>22s} {'baseline' if base else '':>22s}")
+    for lab, f in rows:
+        print(f"{lab:32s} {f(o):>22s} {f(base) if base else '':>22s}")
 
 
 def add_subcommands(sub) -> None:
@@ -63,5 +73,7 @@ def add_subcommands(sub) -> None:
     p.add_argument("--rates", default="1000,2000,5000,10000", help="rates of the sweep (Hz)")
     p.add_argument("--domain", type=int, default=77, help="first ROS_DOMAIN_ID to use")
     p.add_argument("--out", default="out/bench")
+    p.add_argument("--floor", default=str(DEFAULT_FLOOR), help="the C floor's run.sh (skipped if missing)")
+    p.add_argument("--no-baseline", action="store_true", help="skip the plain-rclpy baseline")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)

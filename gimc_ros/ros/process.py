@@ -32,10 +32,11 @@ def parse_node_args(argv, prog: str, description: str):
 
     argv = list(sys.argv if argv is None else argv)
     ap = argparse.ArgumentParser(prog=prog, description=description)
-    ap.add_argument("--executor", choices=EXECUTORS, default=os.environ.get("GIMC_EXECUTOR", "events"),
-                    help="rclpy executor: 'events' (rclpy.experimental.EventsExecutor, driven by "
-                         "spin_once: lowest latency) or 'single' (SingleThreadedExecutor). "
-                         "Default: $GIMC_EXECUTOR or events")
+    ap.add_argument("--executor", choices=EXECUTORS, default=os.environ.get("GIMC_EXECUTOR", "single"),
+                    help="executor of the node's parameters, services and timers (the 1 kHz path has "
+                         "a thread of its own): 'single' (SingleThreadedExecutor) or 'events' "
+                         "(rclpy.experimental.EventsExecutor, driven by spin_once). "
+                         "Default: $GIMC_EXECUTOR or single")
     ap.add_argument("--stats-out", default=None, metavar="PATH",
                     help="write the probes of the whole run (every tick / step, for gimc bench) "
                          "as JSON to PATH at exit")
