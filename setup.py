@@ -10,6 +10,7 @@ colcon-python-setup-py (0.2.9) reads the configured distribution through ``repr`
 ``packaging.specifiers.SpecifierSet``, whose repr is not a literal, so colcon fails to identify
 the package. :class:`_Distribution` keeps it as the equivalent string (the pre-pyproject form).
 """
+import sys
 from glob import glob
 
 from setuptools import setup
@@ -27,11 +28,16 @@ class _Distribution(Distribution):
                 obj.python_requires = str(value)
 
 
-setup(
-    distclass=_Distribution,
-    data_files=[
-        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
-        (f"share/{PACKAGE}", ["package.xml"]),
-        (f"share/{PACKAGE}/params", sorted(glob("params/*.yaml"))),
-    ],
-)
+DATA = [
+    ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+    (f"share/{PACKAGE}", ["package.xml"]),
+    (f"share/{PACKAGE}/params", sorted(glob("params/*.yaml"))),
+    (f"share/{PACKAGE}/launch", sorted(glob("launch/*.py"))),
+]
+# A wheel (pip install, also editable) puts the console scripts in <prefix>/bin; `ros2 run` looks
+# in <prefix>/lib/gimc_ros: small launchers there exec the console scripts. colcon's setup.py
+# install/develop already sends the scripts to lib/gimc_ros (setup.cfg), so they are not added.
+if {"bdist_wheel", "editable_wheel"} & set(sys.argv):
+    DATA.append((f"lib/{PACKAGE}", sorted(glob("resource/launchers/*"))))
+
+setup(distclass=_Distribution, data_files=DATA)

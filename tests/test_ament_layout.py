@@ -32,7 +32,7 @@ def _copy_source(dst: Path) -> Path:
     src = dst / "src" / PKG
     src.mkdir(parents=True)
     ign = shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info", "build")
-    for name in ("gimc_ros", "plant_sim_node", "controller_node", "params", "resource"):
+    for name in ("gimc_ros", "plant_sim_node", "controller_node", "params", "resource", "launch"):
         shutil.copytree(ROOT / name, src / name, ignore=ign)
     for name in ("pyproject.toml", "setup.py", "setup.cfg", "package.xml", "README.md"):
         shutil.copy2(ROOT / name, src / name)
@@ -154,7 +154,37 @@ def test_pip_install_still_gives_console_scripts(tmp_path):
         exe = venv / "bin" / n
         assert exe.is_file() and os.access(exe, os.X_OK), f"pip did not install {exe}"
         assert exe.read_text().splitlines()[0].startswith(f"#!{venv}")
+    # `ros2 run gimc_ros <exe>` resolves <prefix>/lib/gimc_ros/<exe>: a launcher that execs bin/<exe>
+    for n in NODES + ("gimc",):
+        exe = venv / "lib" / PKG / n
+        assert exe.is_file() and os.access(exe, os.X_OK), f"pip did not install the launcher {exe}"
+        target = exe.parent / ".." / ".." / "bin" / n
+        assert f'/../../bin/{n}"' in exe.read_text() and target.resolve() == (venv / "bin" / n).resolve()
+        _run(["sh", "-n", str(exe)], cwd=tmp_path)
+    assert (venv / "share" / PKG / "launch" / "gimc.launch.py").is_file()
     site = venv / "lib" / PY / "site-packages"
     assert (site / "controller_node" / "node.py").is_file()
     assert (site / PKG / "control" / "data" / "controllers.npz").is_file()
     assert (venv / "share/ament_index/resource_index/packages" / PKG).is_file()
+
+
+def test_launch_file_names_real_executables_params_and_faults():
+    """The launch package is not on PyPI: what can be checked without it is checked here."""
+    import tomllib
+
+    from gimc_ros.ros.specs import plant_specs
+
+    path = ROOT / "launch" / "gimc.launch.py"
+    tree = ast.parse(path.read_text())
+    strings = {n.value for n in ast.walk(tree) if isinstance(n, ast.Constant) and isinstance(n.value, str)}
+    scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
+    for exe in ("plant_sim_node", "controller_node"):
+        assert exe in strings and exe in scripts
+    for y in ("plant_sim.yaml", "controller.yaml"):
+        assert y in strings and (ROOT / "params" / y).is_file()
+    faults = next(n.value for n in ast.walk(tree) if isinstance(n, ast.Assign)
+                  and getattr(n.targets[0], "id", "") == "FAULTS")
+    faults = {e.value for e in faults.elts}
+    runtime = {s.name for s in plant_specs() if not s.read_only} - {"lockstep_latency_s"}
+    assert faults == runtime
+    assert "generate_launch_description" in {f.name for f in tree.body if isinstance(f, ast.FunctionDef)}

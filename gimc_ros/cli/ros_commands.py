@@ -158,6 +158,43 @@ def _cmd_demo(args) -> int:
     return run_demo(args)
 
 
+def _cmd_up(args) -> int:
+    """Both nodes with their params files, like launch/gimc.launch.py, until Ctrl-C or a node exits."""
+    import os
+    import signal as sig
+    from pathlib import Path
+
+    from ..ros.session import ros_env, start_node, stop_node
+
+    params = Path(__file__).resolve().parents[2] / "params"  # a source checkout (editable install)
+    if not params.is_dir():
+        params = Path(sys.prefix) / "share" / "gimc_ros" / "params"  # a wheel's data files
+    files = {"plant": args.plant_params or str(params / "plant_sim.yaml"),
+             "controller": args.controller_params or str(params / "controller.yaml")}
+    for f in files.values():
+        if not Path(f).is_file():
+            print(f"gimc up: params file {f!r} does not exist", file=sys.stderr)
+            return 2
+    env = ros_env(args.domain)
+    common = ["--ros-args"] + (["-r", f"__ns:={args.ns}"] if args.ns else [])
+    faults = [a for kv in args.set or () for a in ("-p", kv.replace("=", ":=", 1))]
+    procs = [start_node("plant_sim_node", env, None, common + ["--params-file", files["plant"], *faults]),
+             start_node("controller_node", env, None, common + ["--params-file", files["controller"]])]
+    print(f"gimc up: plant_sim_node (pid {procs[0].pid}) and controller_node (pid {procs[1].pid}) in "
+          f"namespace {args.ns or '/'}, ROS_DOMAIN_ID={os.environ.get('ROS_DOMAIN_ID', env.get('ROS_DOMAIN_ID', '0'))}; "
+          "Ctrl-C stops both")
+    try:
+        while all(p.poll() is None for p in procs):
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        sig.signal(sig.SIGINT, sig.SIG_IGN)
+        codes = [stop_node(p) for p in procs]
+    bad = [c for c in codes if c not in (0, None, -2, 130)]
+    return 1 if bad else 0
+
+
 def _cmd_docs(args) -> int:
     from ..ros.docgen import write_or_check
 
@@ -172,11 +209,6 @@ def _cmd_docs(args) -> int:
 
 def add_subcommands(subparsers) -> None:
     """Register demo, param, echo, record, monitor and docs on an argparse ``subparsers`` object."""
-    p = subparsers.add_parser("docs", help="write params/*.yaml, docs/parameters.md and docs/topics.md "
-                              "from the parameter specs and the topic table")
-    p.add_argument("--check", action="store_true", help="only check; exit 1 if a file has drifted")
-    p.set_defaults(func=_cmd_docs)
-
     def common(p):
         p.add_argument("--domain", type=int, default=None,
                        help="ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID; demo: random 100-230)")
@@ -226,3 +258,17 @@ def add_subcommands(subparsers) -> None:
     p.add_argument("--period", type=float, default=0.2)
     p.add_argument("--duration", type=float, default=0.0, help="stop after S seconds (0: never)")
     p.set_defaults(func=_cmd_monitor)
+
+    p = subparsers.add_parser("up", help="start both nodes with their params files (what "
+                              "launch/gimc.launch.py does, for pip installs)")
+    common(p)
+    p.add_argument("--ns", default="", help="namespace of the rig, e.g. /rig2")
+    p.add_argument("--plant-params", default=None, help="plant params file (default params/plant_sim.yaml)")
+    p.add_argument("--controller-params", default=None, help="controller params file (default params/controller.yaml)")
+    p.add_argument("--set", action="append", metavar="NAME=VALUE", help="a plant parameter, e.g. delay_s=0.0015")
+    p.set_defaults(func=_cmd_up)
+
+    p = subparsers.add_parser("docs", help="write params/*.yaml, docs/parameters.md and docs/topics.md "
+                              "from the parameter specs and the topic table")
+    p.add_argument("--check", action="store_true", help="only check; exit 1 if a file has drifted")
+    p.set_defaults(func=_cmd_docs)
