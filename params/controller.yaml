@@ -18,8 +18,8 @@
     # a finite float in [0, 10] s: time over which q's gain moves between 0 and 1 on a switch
     ramp_s: 0.0
     # --- read-only (start-up only) ---
-    # an int in [0, 99]: SCHED_FIFO priority of the executor thread (0: normal scheduling)
-    rt_priority: 0
+    # an int in [0, 99]: SCHED_FIFO priority of the measurement -> command thread (0: normal; refused without CAP_SYS_NICE / an rtprio limit: then a WARN and normal scheduling)
+    rt_priority: 50
     # a finite float in [0.002, 0.5] s: no measurement for this long = measurements stale: noticed (counted, logged, ERROR on /diagnostics at once); the plant keeps the last command; must be below lost_peer_timeout_s
     stale_after_s: 0.01
     # a finite float in [0.002, 1] s: no measurement for this long = lost peer: coil off (the safe state), ERROR on /diagnostics, states re-initialised when measurements return

@@ -36,5 +36,5 @@
     wait_for_controller: true
     # an int in [1, 100]: with wait_for_controller: the gap subscribers to wait for (2 = the controller and a recorder, so the bag has sample 0)
     wait_for_subscribers: 1
-    # an int in [0, 99]: SCHED_FIFO priority of the 1 kHz loop thread (0: normal scheduling)
-    rt_priority: 0
+    # an int in [0, 99]: SCHED_FIFO priority of the 1 kHz loop thread (0: normal; refused without CAP_SYS_NICE / an rtprio limit: then a WARN and normal scheduling)
+    rt_priority: 50

@@ -113,6 +113,8 @@ class PlantSimNode(ValidatedNode):
         self._wall_minus_mono = 0
         self._ev_i = 0
         self._started = False
+        self._state_due = False
+        self._sent_ns = 0
 
     # ---------------------------------------------------------------- executor side
     def _post_set(self, params) -> None:
@@ -154,7 +156,10 @@ class PlantSimNode(ValidatedNode):
             raise
 
     def _run(self) -> None:
-        tune_thread_for_latency(self.v["rt_priority"], node_log(self))
+        # lockstep has no deadline to keep and runs flat out: at SCHED_FIFO it would starve every
+        # other thread of the machine (the controller's executor, DDS, an observer)
+        rt = 0 if self.lockstep else self.v["rt_priority"]
+        tune_thread_for_latency(rt, node_log(self))
         if self.v["wait_for_controller"]:
             self._wait_for_peers()
         t0 = time.monotonic_ns() + 5 * self.period_ns
@@ -178,8 +183,10 @@ class PlantSimNode(ValidatedNode):
                 self._await_command(k, time.monotonic_ns() + int(self.v["lockstep_timeout_s"] * 1e9))
                 if not self._flags[k % RING] and not self._stop.is_set():
                     self.timeouts += 1
+                self._publish_state()
             else:
                 self._await_command(k, self.ticks.deadline_ns(k + 1) - self.ticks.lead_ns)
+                self._publish_state()
                 sleeper.sleep_until_ns(self.ticks.deadline_ns(k + 1) - self.ticks.lead_ns)
             self.ticks.advance()
             if self.n_samples is not None and self.ticks.k >= self.n_samples:
@@ -244,9 +251,16 @@ class PlantSimNode(ValidatedNode):
             self.probe["pub"].put(k, p1 - p0)
             self.probe["slot"].put(k, k + self.ticks.skipped_ns // self.period_ns)
         self.published += 1
-        if k % self.v["true_state_every"] == 0:
+        if k % self.v["true_state_every"] == 0:  # packed now (the state at t_k), sent after the command
             sim = self.sim
-            self.pub_state.publish(self._state_buf.pack(s, ns, sim.gap_m, sim.vel_m_s, sim.current_A))
+            self._state_buf.pack(s, ns, sim.gap_m, sim.vel_m_s, sim.current_A)
+            self._state_due = True
+
+    def _publish_state(self) -> None:
+        """Once per sample, after the command: the monitoring stream true_state, if due."""
+        if self._state_due:
+            self._state_due = False
+            self.pub_state.publish(self._state_buf.buf)
 
     def _await_command(self, k: int, until_ns: int) -> None:
         """Once per sample: wait on the command subscription until sample k is answered or

@@ -19,6 +19,7 @@ import time
 import numpy as np
 
 
+# long: the baseline is deliberately one plain rclpy script, as its users would write it
 def _plant(args) -> int:
     import rclpy
     from rclpy.executors import SingleThreadedExecutor

@@ -43,7 +43,7 @@ DEFAULT_FLOOR = Path(__file__).resolve().parents[3] / "shared" / "floor" / "run.
 
 #: SCHED_FIFO priority asked for by our nodes (refused gracefully, and logged, without the right);
 #: $GIMC_BENCH_RT_PRIORITY overrides it (0 = normal scheduling)
-RT_PRIORITY = int(os.environ.get("GIMC_BENCH_RT_PRIORITY", "20"))
+RT_PRIORITY = int(os.environ.get("GIMC_BENCH_RT_PRIORITY", "50"))
 
 
 def _commands(kind: str, duration: float, rate: float, tmp: Path) -> tuple[list, list]:

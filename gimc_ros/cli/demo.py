@@ -27,49 +27,16 @@ def run_demo(args) -> int:
     print(f"gimc demo: ROS_DOMAIN_ID={domain}, LOCALHOST discovery, timing={args.timing}, logs in {out}")
     procs = [start_node("plant_sim_node", env, out / "plant_sim.log", plant_args),
              start_node("controller_node", env, out / "controller.log", ctl_args)]
-    interrupted = False
-    rc = 0
-    metrics = {}
+    interrupted, rc, metrics, live = False, 0, {}, None
     try:
         with RosSession("gimc_demo", domain=domain) as s:
             live = Live(s, record=True, fast_extras=False)
             thr = s.get_params("/controller", ["threshold"], timeout=20.0)["threshold"]
             print(f"threshold J_th = {thr:.3e} m")
-            if not s.wait_for(lambda: live.t_plant > 0.3, 30.0):
-                print("gimc demo: the plant did not start", file=sys.stderr)
+            times = _run_case(s, live, thr, args.duration)
+            if times is None:
                 return 1
-            if abs(live.true_gap - NOMINAL.gap_op_m) > 0.5e-3:
-                print(f"gimc demo: ball not levitating (gap {live.true_gap * 1e3:.3f} mm)", file=sys.stderr)
-                return 1
-            print(f"ball levitating at {live.true_gap * 1e3:.3f} mm; commanding the 1 mm step")
-            ok, reason = s.set_param("/controller", "reference_m", 0.001)
-            t_step = live.t_plant
-            print(f"  t={t_step:7.3f} s  reference_m := 0.001 ({'accepted' if ok else reason})")
-            fault_done = False
-            t_fault = None
-            n_switch = 0
-            last_print = 0.0
-            while live.t_plant - t_step < args.duration:
-                t = live.t_plant
-                if not fault_done and t - t_step >= 0.5:
-                    ok, reason = s.set_param("/plant_sim", "delay_s", STABILITY_DELAY_S)
-                    t_fault = live.t_plant
-                    fault_done = True
-                    print(f"  t={t_fault:7.3f} s  delay_s := {STABILITY_DELAY_S} ({'accepted' if ok else reason})")
-                while n_switch < len(live.switch_log):
-                    ts, name = live.switch_log[n_switch]
-                    n_switch += 1
-                    if not ts >= 0 or n_switch == 1 and name == "K0":  # the latched initial state
-                        continue
-                    print(f"  t={ts:7.3f} s  SWITCH -> active controller {name}")
-                if time.monotonic() - last_print > 0.1:
-                    last_print = time.monotonic()
-                    r = abs(live.r)
-                    mark = ">" if r > thr else " "
-                    print(f"  t={t:7.3f} s  gap {live.true_gap * 1e3:7.4f} mm  |r| {r:.3e} {mark} J_th "
-                          f"{thr:.3e}  {live.active}", flush=True)
-                time.sleep(0.01)
-            metrics = _demo_metrics(live, thr, t_step, t_fault, args)
+            metrics = _demo_metrics(live, thr, *times, args)
     except KeyboardInterrupt:
         interrupted = True
         print("\ngimc demo: interrupted, stopping the nodes")
@@ -80,17 +47,56 @@ def run_demo(args) -> int:
         codes = [stop_node(p) for p in procs]
     if metrics:
         metrics["node_exit_codes"] = codes
-        _demo_plots(metrics.pop("_traces"), metrics, out)
-        (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=_json_default))
-        t_fault = metrics.get("fault_time_s")
-        with open(out / "trace.csv", "w") as fh:  # for `gimc study calibration --recording`
-            fh.write("t_s,r,fault\n")
-            for t, r in live.rec_r:
-                fh.write(f"{t:.6f},{r:.9e},{int(t_fault is not None and t >= t_fault)}\n")
-        print(f"wrote {out / 'metrics.json'}, {out / 'demo.png'}, {out / 'trace.csv'}")
-        print(json.dumps({k: metrics[k] for k in ("levitated", "switch_times_s", "max_abs_deviation_m",
-                                                  "final_rms_error_m") if k in metrics}))
+        _write_outputs(metrics, live, out)
     return 130 if interrupted else rc
+
+
+def _run_case(s: RosSession, live: Live, thr: float, duration_s: float):
+    """Wait for levitation, command the step, inject the delay 0.5 s later, print |r| and the
+    switches; returns (t_step, t_fault) in plant time, or None if the ball never levitated."""
+    if not s.wait_for(lambda: live.t_plant > 0.3, 30.0):
+        print("gimc demo: the plant did not start", file=sys.stderr)
+        return None
+    if abs(live.true_gap - NOMINAL.gap_op_m) > 0.5e-3:
+        print(f"gimc demo: ball not levitating (gap {live.true_gap * 1e3:.3f} mm)", file=sys.stderr)
+        return None
+    print(f"ball levitating at {live.true_gap * 1e3:.3f} mm; commanding the 1 mm step")
+    ok, reason = s.set_param("/controller", "reference_m", 0.001)
+    t_step = live.t_plant
+    print(f"  t={t_step:7.3f} s  reference_m := 0.001 ({'accepted' if ok else reason})")
+    t_fault, n_switch, last_print = None, 0, 0.0
+    while live.t_plant - t_step < duration_s:
+        t = live.t_plant
+        if t_fault is None and t - t_step >= 0.5:
+            ok, reason = s.set_param("/plant_sim", "delay_s", STABILITY_DELAY_S)
+            t_fault = live.t_plant
+            print(f"  t={t_fault:7.3f} s  delay_s := {STABILITY_DELAY_S} ({'accepted' if ok else reason})")
+        while n_switch < len(live.switch_log):
+            ts, name = live.switch_log[n_switch]
+            n_switch += 1
+            if not ts >= 0 or n_switch == 1 and name == "K0":  # the latched initial state
+                continue
+            print(f"  t={ts:7.3f} s  SWITCH -> active controller {name}")
+        if time.monotonic() - last_print > 0.1:
+            last_print = time.monotonic()
+            r = abs(live.r)
+            print(f"  t={t:7.3f} s  gap {live.true_gap * 1e3:7.4f} mm  |r| {r:.3e} {'>' if r > thr else ' '} J_th "
+                  f"{thr:.3e}  {live.active}", flush=True)
+        time.sleep(0.01)
+    return t_step, t_fault
+
+
+def _write_outputs(metrics: dict, live: Live, out: Path) -> None:
+    _demo_plots(metrics.pop("_traces"), metrics, out)
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=_json_default))
+    t_fault = metrics.get("fault_time_s")
+    with open(out / "trace.csv", "w") as fh:  # for `gimc study calibration --recording`
+        fh.write("t_s,r,fault\n")
+        for t, r in live.rec_r:
+            fh.write(f"{t:.6f},{r:.9e},{int(t_fault is not None and t >= t_fault)}\n")
+    print(f"wrote {out / 'metrics.json'}, {out / 'demo.png'}, {out / 'trace.csv'}")
+    print(json.dumps({k: metrics[k] for k in ("levitated", "switch_times_s", "max_abs_deviation_m",
+                                              "final_rms_error_m") if k in metrics}))
 
 
 def _json_default(o):

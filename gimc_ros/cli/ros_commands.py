@@ -207,6 +207,7 @@ def _cmd_docs(args) -> int:
     return 0
 
 
+# long: one argparse table of the ROS subcommands, read top to bottom
 def add_subcommands(subparsers) -> None:
     """Register demo, param, echo, record, monitor and docs on an argparse ``subparsers`` object."""
     def common(p):
@@ -219,7 +220,7 @@ def add_subcommands(subparsers) -> None:
     p.add_argument("--out", default="out/demo", help="output directory")
     p.add_argument("--duration", type=float, default=3.0, help="seconds (plant time) after the step")
     p.add_argument("--timing", choices=("realtime", "lockstep"), default="realtime")
-    p.add_argument("--rt-priority", type=int, default=20,
+    p.add_argument("--rt-priority", type=int, default=50,
                    help="SCHED_FIFO priority for both nodes (0: normal scheduling; refused "
                         "without CAP_SYS_NICE, then the nodes run normally and log it)")
     p.set_defaults(func=_cmd_demo)

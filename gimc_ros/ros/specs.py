@@ -35,8 +35,8 @@ def plant_specs() -> list[ParamSpec]:
         ParamSpec("wait_for_subscribers", 1, "with wait_for_controller: the gap subscribers to wait "
                   "for (2 = the controller and a recorder, so the bag has sample 0)", "int", lo=1,
                   hi=100, read_only=True),
-        ParamSpec("rt_priority", 0, "SCHED_FIFO priority of the 1 kHz loop thread (0: normal "
-                  "scheduling)", "int", lo=0, hi=99, read_only=True),
+        ParamSpec("rt_priority", 50, "SCHED_FIFO priority of the 1 kHz loop thread (0: normal; refused "
+                  "without CAP_SYS_NICE / an rtprio limit: then a WARN and normal scheduling)", "int", lo=0, hi=99, read_only=True),
         ParamSpec("mass_kg", p.mass_kg, "ball mass (nominal 0.357 kg; Table II: 0.197 kg)",
                   lo=0.05, hi=2.0, unit="kg"),
         ParamSpec("delay_s", 0.0, "injected actuator/communication delay added to every command "
@@ -69,8 +69,8 @@ def controller_specs(threshold: float) -> list[ParamSpec]:
                   "Q's), 'running' (nothing, the paper's structure)", "str", choices=SWITCH_INITS),
         ParamSpec("ramp_s", 0.0, "time over which q's gain moves between 0 and 1 on a switch",
                   lo=0.0, hi=10.0, unit="s"),
-        ParamSpec("rt_priority", 0, "SCHED_FIFO priority of the executor thread (0: normal "
-                  "scheduling)", "int", lo=0, hi=99, read_only=True),
+        ParamSpec("rt_priority", 50, "SCHED_FIFO priority of the measurement -> command thread (0: normal; "
+                  "refused without CAP_SYS_NICE / an rtprio limit: then a WARN and normal scheduling)", "int", lo=0, hi=99, read_only=True),
         ParamSpec("stale_after_s", 0.01, "no measurement for this long = measurements stale: "
                   "noticed (counted, logged, ERROR on /diagnostics at once); the plant keeps the last "
                   "command; must be below lost_peer_timeout_s", lo=0.002, hi=0.5, unit="s",

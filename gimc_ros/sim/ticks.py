@@ -13,10 +13,11 @@ import time
 
 from .realtime import DeadlineSleeper
 
-#: sleep until this long before a deadline: the integration (~20 us) and the kernel's wake-up
-#: latency leave the latency path; half the simulator's 0.1 ms substep, so a command arriving in
-#: the last 50 us before t_k rounds to t_k in the timing model and is applied at t_k exactly
-ADVANCE_LEAD_NS = 50_000
+#: sleep until this long before a deadline, integrate, then busy-wait to the deadline: clock_nanosleep
+#: wakes 50-100 us late at p50 on these VMs (timer slack 1 ns; measured), so the sample is published
+#: on t_k and not after it. A command of the previous sample that arrives in the last ADVANCE_LEAD_NS
+#: before t_k is applied at t_k (an error of at most this much, for commands already ~0.85 ms late).
+ADVANCE_LEAD_NS = 150_000
 #: a wake-up this late means the process stalled: the schedule skips instead of replaying
 STALL_NS = 5_000_000
 
