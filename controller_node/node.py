@@ -30,7 +30,7 @@ from gimc_ros.ros.diagnostics import Ring, diagnostic_array, rate_hz
 from gimc_ros.ros.hotpath import HotReader, HotWriter
 from gimc_ros.ros.outbox import Outbox
 from gimc_ros.ros.params import ValidatedNode
-from gimc_ros.ros.process import RunProbe, init_rclpy, node_log, parse_node_args, serve
+from gimc_ros.ros.process import RunProbe, init_rclpy, node_log, parse_node_args, raise_dds_threads, serve
 from gimc_ros.ros.qos import DIAG_QOS, EVENTS_QOS, LOOP_READER_QOS, SENSOR_QOS, STATE_QOS
 from gimc_ros.ros.specs import controller_specs
 from gimc_ros.sim.realtime import percentiles_us, tune_thread_for_latency
@@ -172,6 +172,7 @@ class ControllerNode(ValidatedNode):
 
     def _run(self) -> None:
         tune_thread_for_latency(self.v["rt_priority"], node_log(self))
+        raise_dds_threads(self.v["rt_priority"], node_log(self))
         wait, take = self.sub_gap.wait_ns, self.sub_gap.take
         half_stale = self.stale_ns // 2
         while not self._stop.is_set():

@@ -35,7 +35,7 @@ from gimc_ros.ros.diagnostics import Ring, diagnostic_array, rate_hz
 from gimc_ros.ros.hotpath import HotReader, HotWriter
 from gimc_ros.ros.outbox import Outbox
 from gimc_ros.ros.params import ValidatedNode
-from gimc_ros.ros.process import RunProbe, init_rclpy, node_log, parse_node_args, serve
+from gimc_ros.ros.process import RunProbe, init_rclpy, node_log, parse_node_args, raise_dds_threads, serve
 from gimc_ros.ros.qos import DIAG_QOS, EVENTS_QOS, LOOP_READER_QOS, SENSOR_QOS
 from gimc_ros.ros.specs import plant_specs
 from gimc_ros.sim.realtime import DeadlineSleeper, percentiles_us, tune_thread_for_latency
@@ -160,6 +160,7 @@ class PlantSimNode(ValidatedNode):
         # other thread of the machine (the controller's executor, DDS, an observer)
         rt = 0 if self.lockstep else self.v["rt_priority"]
         tune_thread_for_latency(rt, node_log(self))
+        raise_dds_threads(rt, node_log(self))
         if self.v["wait_for_controller"]:
             self._wait_for_peers()
         t0 = time.monotonic_ns() + 5 * self.period_ns

@@ -112,6 +112,30 @@ def guard_signals(grace_s: float = 5.0) -> threading.Event:
     return stop
 
 
+def raise_dds_threads(priority: int, log) -> int:
+    """SCHED_FIFO ``priority`` for this process's Fast DDS threads (names ``dds.*``: the receive
+    threads that hand each sample to the loop); under a CPU load at normal priority a sample
+    otherwise waits for them in the run queue. Returns how many were raised; a refusal is
+    logged through ``log(level, text)`` once."""
+    if priority <= 0:
+        return 0
+    n = 0
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            with open(f"/proc/self/task/{tid}/comm") as fh:
+                if not fh.read().startswith("dds."):
+                    continue
+            os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(priority))
+            n += 1
+        except FileNotFoundError:
+            continue
+        except OSError as e:
+            log("warning", f"DDS threads at SCHED_FIFO {priority} refused ({e}): normal scheduling")
+            return n
+    log("info", f"{n} DDS threads at SCHED_FIFO {priority}")
+    return n
+
+
 def init_rclpy(argv) -> threading.Event:
     """guard_signals + rclpy.init without rclpy's own signal handlers."""
     from rclpy.signals import SignalHandlerOptions
