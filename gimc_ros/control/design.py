@@ -19,6 +19,7 @@ piecewise-constant current, so f = 0 (to rounding) on the ZOH linear plant.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -43,10 +44,31 @@ def synthesize_all(p: MaglevParams = NOMINAL, timeout_s: float = 60.0) -> dict:
     return out
 
 
+#: computes the detector's second thresholds {'energy_threshold', 'step_threshold'} by (7) for
+#: the controllers being saved: fn(designs, latency_budget_s) -> dict. Registered by
+#: ``gimc_ros.experiments.calibration`` (the control layer cannot import the simulator), which
+#: ``gimc design`` imports before it saves.
+_detector_calibrator = None
+
+
+def register_detector_calibrator(fn) -> None:
+    global _detector_calibrator
+    _detector_calibrator = fn
+
+
 def save_artefact(designs: dict, threshold: float, latency_budget_s: float,
-                  path: Path = ARTEFACT) -> None:
+                  path: Path = ARTEFACT, detector: dict | None = None) -> None:
+    """Write K0, K, J_th, the latency budget and the detector's E_th and J_step (``detector``;
+    None: computed by the registered calibrator, see :func:`register_detector_calibrator`)."""
+    if detector is None:
+        if _detector_calibrator is None:
+            raise RuntimeError("no detector thresholds given and no calibrator registered "
+                               "(import gimc_ros.experiments.calibration)")
+        detector = _detector_calibrator(designs, latency_budget_s)
     arrays = {"version": np.array(ARTEFACT_VERSION), "Ts_s": np.array(TS_S),
-              "threshold": np.array(threshold), "latency_budget_s": np.array(latency_budget_s)}
+              "threshold": np.array(threshold), "latency_budget_s": np.array(latency_budget_s),
+              "energy_threshold": np.array(float(detector["energy_threshold"])),
+              "step_threshold": np.array(float(detector["step_threshold"]))}
     for name, (K, gam, w) in designs.items():
         for m in "ABCD":
             arrays[f"{name}_{m}"] = getattr(K, m)
@@ -60,6 +82,14 @@ def load_threshold(path: Path = ARTEFACT) -> float:
     """The calibrated detector threshold J_th (7) stored with the controllers by ``gimc design``."""
     with np.load(path) as z:
         return float(z["threshold"])
+
+
+def load_detector_thresholds(path: Path = ARTEFACT) -> dict:
+    """E_th (energy statistic) and J_step (|r| inside the set-point gate), both by (7), stored by
+    ``gimc design``. An artefact without them gives inf and None (energy off, no gate on |r|)."""
+    with np.load(path) as z:
+        return {"energy_threshold": float(z["energy_threshold"]) if "energy_threshold" in z else math.inf,
+                "step_threshold": float(z["step_threshold"]) if "step_threshold" in z else None}
 
 
 def load_latency_budget(path: Path = ARTEFACT) -> float:
@@ -95,7 +125,9 @@ class GimcDesign:
     """Everything the GIMC stepper needs, all discrete at ``dt``.
 
     plant: ZOH model of (12); L: its observer gain (17); k0, k: discretised K0 and K;
-    Lk: K0's factorisation gain (18); q: Q of (5); h: the detector filter H (19).
+    Lk: K0's factorisation gain (18); q: Q of (5); h: the detector filter H (19);
+    energy_threshold E_th and step_threshold J_step: the detector's second thresholds by (7)
+    (docs/detection.md), from the artefact.
     """
 
     params: MaglevParams
@@ -108,6 +140,8 @@ class GimcDesign:
     q: DSS
     h: DSS
     gamma: dict
+    energy_threshold: float = math.inf
+    step_threshold: float | None = None
 
     @classmethod
     def build(cls, designs: dict | None = None, p: MaglevParams = NOMINAL, dt: float = TS_S,
@@ -126,8 +160,48 @@ class GimcDesign:
         else:
             Lk = place_observer_gain(k0.A, k0.C, k0_poles_z)
         q = youla_q(plant, L, k0, Lk, k)
+        th = load_detector_thresholds() if ARTEFACT.exists() else {}
         return cls(p, dt, plant, L, k0, Lk, k, q, detector_filter(dt),
-                   {n: designs[n][1] for n in ("K0", "K")})
+                   {n: designs[n][1] for n in ("K0", "K")}, **th)
+
+
+def stepper_matrices(d: GimcDesign) -> dict:
+    """C_out (rows f, r, q, u0 over v = [x_k, x_o, x_q, x_h, y, r_ref, u_a]) and Phi (x^+ = Phi v)
+    of the stepper, with the slices of the state blocks (docs/design.md, "The stepper")."""
+    G, K0, Q, H = d.plant, d.k0, d.q, d.h
+    nk, no, nq, nh = K0.order, G.order, Q.order, H.order
+    n = nk + no + nq + nh
+    sk, so, sq, sh = (slice(0, nk), slice(nk, nk + no), slice(nk + no, nk + no + nq),
+                      slice(nk + no + nq, n))
+    iy, ir, iu = n, n + 1, n + 2
+    Cout = np.zeros((4, n + 3))
+    Cout[0, so] = G.C[0]  # f = C xo - y
+    Cout[0, iy] = -1.0
+    Cout[1, sh] = H.C[0]  # r = C_h xh (ZOH H has D = 0)
+    Cout[2, sq] = Q.C[0]  # q = C_q xq + D_q f
+    Cout[2, :] += Q.D[0, 0] * Cout[0, :]
+    Cout[3, sk] = K0.C[0]  # u0 = C_k xk + D_k (r_ref - y)
+    Cout[3, iy] = -K0.D[0, 0]
+    Cout[3, ir] = K0.D[0, 0]
+    Phi = np.zeros((n, n + 3))
+    # K0 block in observer form, driven by the *applied* current (anti-windup):
+    # x_k^+ = (A_k + L_k C_k) x_k + (B_k + L_k D_k) e - L_k u_a
+    Bkh = K0.B[:, 0] + d.Lk[:, 0] * K0.D[0, 0]
+    Phi[sk, sk] = K0.A + d.Lk @ K0.C
+    Phi[sk, iy] = -Bkh
+    Phi[sk, ir] = Bkh
+    Phi[sk, iu] = -d.Lk[:, 0]
+    Phi[so, so] = G.A + d.L @ G.C
+    Phi[so, iu] = G.B[:, 0]
+    Phi[so, iy] = -d.L[:, 0]
+    # xq+ = Aq xq + Bq f ; xh+ = Ah xh + Bh f, with f = Cout[0] v
+    Phi[sq, :] = np.outer(Q.B[:, 0], Cout[0])
+    Phi[sq, sq] += Q.A
+    Phi[sh, :] = np.outer(H.B[:, 0], Cout[0])
+    Phi[sh, sh] += H.A
+    return {"Cout": Cout, "Phi": Phi, "n": n, "iy": iy, "ir": ir, "iu": iu, "sq": sq, "so": so,
+            "skoq": slice(0, nk + no + nq), "xo_seed": G.C[0] / float(G.C[0] @ G.C[0]),
+            "qd": float(Q.D[0, 0])}
 
 
 def report(designs: dict | None = None, p: MaglevParams = NOMINAL, dt: float = TS_S) -> dict:

@@ -1,35 +1,9 @@
-"""The real-time GIMC stepper: one sample of K0, Q, the residual, H and the switch (Fig. 2).
+"""The real-time GIMC stepper: one sample of K0, Q, the residual f (4), H (6), (19), the
+detection statistics and the switch (7), (Fig. 2), all on preallocated buffers.
 
-Signals per sample k (deviations from the operating point X, I):
-    y   = measured gap - X                       e = r_ref - y
-    f   = C x_o - y                              residual (4): N~ u - M~ y, in metres
-    r   = H f                                    detector output (6), (19)
-    s   = switch(|r|)                            q applied or not (7)
-    q   = Q f                                    Youla output (5)
-    u   = C_k x_k + D_k e + g q                  K0 block, V~ u = U~ e + q   (g = 1 if s else 0)
-    u_a = clip(I + u, i_min, i_max) - I          the current the coil driver can give
-    x_k^+ = A_k x_k + B_k e - L_k g q            x_o^+ = (A + L C) x_o + B u_a - L y   (unsaturated)
-    x_q^+ = A_q x_q + B_q f                      x_h^+ = A_h x_h + B_h f
-Q's states always run; only its output is gated. At each switch-on the states are
-re-initialised per ``switch_init`` (default 'bumpless': Q's states zeroed and the model observer
-re-seeded at the measurement, x_o = [y, 0], so f = 0 and q = 0 at the switch instant: the
-command is continuous, and K0's block keeps the integrator state that holds the ball; H keeps
-its state). The observer is driven by the applied (clipped) current, so saturation itself
-produces no residual.
-
-Saturation: the K0 block is realised in observer form driven by the applied current,
-x_k^+ = (A_k + L_k C_k) x_k + (B_k + L_k D_k) e - L_k u_a, which equals the block above while the
-driver is not saturated and is the observer-based anti-windup otherwise. With the default
-L_k = 0 it is plain K0: K0's integrator is so slow (pole at -0.01 rad/s) that the tens of
-milliseconds of saturation of a catch from the support wind it up by nothing measurable
-(``test_recovers_after_saturation``: back at X within 0.5 s from 15, 8 and 1 mm, coil off).
-Measured with placed L_k, anti-windup removes the overshoot of large downward steps but makes
-upward steps hit the magnet, so it is not the default.
-
-All the above is two matrix-vector products on preallocated buffers: ``out = C_out v`` gives
-(f, r, q, u0) from v = [x; y; r_ref; u_a], then ``x^+ = Phi v`` (q enters the states only
-through u_a, see "Saturation").  No array is allocated
-per step.
+Per sample: ``out = C_out v`` gives (f, r, q, u0) from v = [x; y; r_ref; u_a], the switch decides
+g, u = u0 + g q (5), then ``x^+ = Phi v``. Signals, the saturation/anti-windup realisation, the
+switch-on initialisations and the detector: docs/design.md and docs/detection.md.
 """
 from __future__ import annotations
 
@@ -37,8 +11,8 @@ import math
 
 import numpy as np
 
-from .design import GimcDesign
-from .detector import Switch
+from .design import GimcDesign, stepper_matrices
+from .detector import ENERGY_TAU_S, GATE_S, GATE_STEP_M, Switch
 from .factorization import DSS
 
 MODES = ("auto", "k0", "k")
@@ -50,67 +24,80 @@ MODES = ("auto", "k0", "k")
 SWITCH_INITS = ("running", "q_reset", "k_reset", "bumpless")
 
 
+#: the detection statistics: 'combined' (|r| > J_th or energy > E_th, set-point gate, the default)
+#: or 'residual' (|r| > J_th only: the detector before issue 12)
+DETECTORS = ("combined", "residual")
+#: evidence hold after the loop itself was late (``GimcStepper.hold_evidence``), s: chosen by
+#: ``gimc study stall`` (docs/detection.md)
+EVIDENCE_HOLD_S = 0.2
+
+
 class StepResult:
     """Filled in place by :meth:`GimcStepper.step` (no allocation per step)."""
 
-    __slots__ = ("current_A", "residual_f", "residual_r", "abs_r", "switch_on", "valid")
+    __slots__ = ("current_A", "residual_f", "residual_r", "abs_r", "energy", "gated", "held",
+                 "switch_on", "valid")
 
     def __init__(self):
         self.current_A = 0.0
         self.residual_f = 0.0
         self.residual_r = 0.0
         self.abs_r = 0.0
+        self.energy = 0.0
+        self.gated = False
+        self.held = False
         self.switch_on = False
         self.valid = True
 
 
 class GimcStepper:
-    """GIMC controller with detector and switch, stepped once per 1 ms sample.
+    """GIMC controller with detector and switch, stepped once per 1 ms sample (Fig. 2).
 
     ``mode``: 'auto' (switch decides), 'k0' (q never applied), 'k' (q always applied: the plain
-    GIMC of Fig. 1, whose y -> u map is K).
+    GIMC of Fig. 1, whose y -> u map is K). ``detector``: one of :data:`DETECTORS`; 'combined'
+    takes E_th and J_step from the design (the artefact) unless ``energy_threshold`` /
+    ``step_threshold`` are given. ``rule`` and ``switch_kw`` (hold_s, quiet_s, settle_s,
+    probe_s, max_dwell_s) go to :class:`~gimc_ros.control.detector.Switch`; ``ramp_s``,
+    ``switch_init`` (:data:`SWITCH_INITS`) and ``arm_after_s`` as in docs/design.md. The paper's
+    hard switch is ``detector='residual', rule='memoryless', ramp_s=0, switch_init='running'``.
 
-    Switching (defaults measured by ``gimc study switching``): ``rule`` of :mod:`detector`;
-    ``ramp_s``, the time over which q's gain moves between 0 and 1; ``switch_init``, what a
-    switch-on does to the states (:data:`SWITCH_INITS`). By the time |r| crosses J_th, K0 has
-    had the faulty loop for tens of milliseconds and the states of the K0 block, the observer
-    and Q hold that history; the same realisation with g = 1 equals K only in its transfer
-    function, and from those states its first milliseconds kick the ball (measured: with a
-    light mass and 2.5-3 ms delay, a touch within 10 ms of the switch, while K started fresh at
-    the same instant recovers). The fault's history sits in the observer (its prediction has
-    drifted from the measurement: f is large, and q = D_Q f + ... kicks) and in Q. 'bumpless'
-    (the default) re-seeds the observer at the measured gap, at rest, and zeroes Q: f = q = 0
-    at the switch instant, so the command is continuous, and K0's block keeps the integrator
-    state that holds the ball at the set-point. 'k_reset' zeroes K0's states too: with the
-    hard switch the loop is then exactly K from zero state (tested), which is as good after a
-    fault at X but has to rebuild the holding current at any other set-point (measured: a 1 mm
-    step, then the 1.5 ms delay: 0.43 mm excursion after the switch, 0.26 mm with 'bumpless').
-    Both fix the switch-on kick (`gimc study sweep`, `gimc study switching`). States are
-    re-initialised only at a switch-on from g = 0 (a rule that switches back and forth, e.g.
-    memoryless, re-initialises at each full switch-on). ``arm_after_s``: the detector ignores
-    |r| for this long after start or reset (measured: start-up transients of the live service
-    otherwise latch the switch before any fault). The paper's hard switch is
-    ``rule='memoryless', ramp_s=0, switch_init='running'``.
-
-    ``step(gap_m, reference_m)``: ``gap_m`` is the measured absolute gap (m); ``reference_m`` the
-    set-point as an offset from the operating gap X (m, positive = lower). Returns a
-    :class:`StepResult` whose ``current_A`` is the absolute coil current command (A).
-
-    A measurement that is not finite or lies outside the physical gap range is not fed to the
-    states: the step holds the previous current command (the documented safe output), counts
-    it in ``bad_measurements`` and returns with ``valid = False``.
+    ``step(gap_m, reference_m)``: measured absolute gap (m), set-point as an offset from X (m,
+    positive = lower); returns the :class:`StepResult` (``current_A``: absolute command, A). A
+    measurement that is not finite or outside the physical range is not fed to the states: the
+    previous command is held, counted in ``bad_measurements``, ``valid = False``.
+    ``hold_evidence(n)``: the loop was late; see its docstring. ``last_cause`` and friends: why
+    the switch last changed.
     """
 
     def __init__(self, design: GimcDesign, threshold: float, mode: str = "auto",
-                 rule: str = "latched", off_ratio: float = 0.5, dwell_s: float = 0.5,
-                 ramp_s: float = 0.0, switch_init: str = "bumpless", arm_after_s: float = 0.5):
+                 rule: str = "evidence", off_ratio: float = 0.5, dwell_s: float = 0.5,
+                 ramp_s: float = 0.0, switch_init: str = "bumpless", arm_after_s: float = 0.5,
+                 detector: str = "combined", energy_threshold: float | None = None,
+                 step_threshold: float | None = None, energy_tau_s: float = ENERGY_TAU_S,
+                 gate_s: float = GATE_S, gate_step_m: float = GATE_STEP_M,
+                 evidence_hold_s: float = EVIDENCE_HOLD_S, **switch_kw):
         self.design = d = design
         if mode not in MODES:
             raise ValueError(f"mode {mode!r} is not one of {MODES}")
+        if detector not in DETECTORS:
+            raise ValueError(f"detector {detector!r} is not one of {DETECTORS}")
+        if not (energy_tau_s >= d.dt and gate_s >= 0.0 and gate_step_m > 0.0 and evidence_hold_s >= 0.0):
+            raise ValueError("energy_tau_s must be >= dt, gate_s and evidence_hold_s >= 0, gate_step_m > 0")
         self.mode = mode
-        self.switch = Switch(threshold, rule, off_ratio, dwell_s)
+        self.detector = detector
+        if detector == "residual":
+            energy_threshold, step_threshold = math.inf, None
+        else:
+            energy_threshold = d.energy_threshold if energy_threshold is None else energy_threshold
+            step_threshold = d.step_threshold if step_threshold is None else step_threshold
+        self._switch_kw = dict(switch_kw, energy_threshold=energy_threshold, step_threshold=step_threshold)
+        self.switch = Switch(threshold, rule, off_ratio, dwell_s, **self._switch_kw)
         p = d.params
         self.dt = d.dt
+        self._a_e = d.dt / energy_tau_s
+        self._gate_n = int(round(gate_s / d.dt))
+        self._hold_n = int(round(evidence_hold_s / d.dt))
+        self.gate_step_m = float(gate_step_m)
         self.ramp_s = ramp_s
         self.switch_init = switch_init
         #: the detector is armed only this long after start or reset: the model observer and H
@@ -121,77 +108,80 @@ class GimcStepper:
         self.gap_lo_m, self.gap_hi_m = p.gap_min_m, p.gap_max_m
         self.u_lo = p.current_min_A - self.current_op_A
         self.u_hi = p.current_max_A - self.current_op_A
-
-        G, K0, Q, H = d.plant, d.k0, d.q, d.h
-        nk, no, nq, nh = K0.order, G.order, Q.order, H.order
-        n = nk + no + nq + nh
-        sk = slice(0, nk)
-        so = slice(nk, nk + no)
-        sq = slice(nk + no, nk + no + nq)
-        sh = slice(nk + no + nq, n)
-        iy, ir, iu = n, n + 1, n + 2
-        self.n = n
-        self._iy, self._ir, self._iu = iy, ir, iu
-
-        Cout = np.zeros((4, n + 3))
-        # f = C xo - y
-        Cout[0, so] = G.C[0]
-        Cout[0, iy] = -1.0
-        # r = C_h xh (ZOH H has D = 0)
-        Cout[1, sh] = H.C[0]
-        # q = C_q xq + D_q f
-        Cout[2, sq] = Q.C[0]
-        Cout[2, :] += Q.D[0, 0] * Cout[0, :]
-        # u0 = C_k xk + D_k (r_ref - y)
-        Cout[3, sk] = K0.C[0]
-        Cout[3, iy] = -K0.D[0, 0]
-        Cout[3, ir] = K0.D[0, 0]
-
-        Phi = np.zeros((n, n + 3))
-        # K0 block in observer form, driven by the *applied* current (anti-windup, see class doc):
-        # x_k^+ = (A_k + L_k C_k) x_k + (B_k + L_k D_k) e - L_k u_a
-        Bkh = K0.B[:, 0] + d.Lk[:, 0] * K0.D[0, 0]
-        Phi[sk, sk] = K0.A + d.Lk @ K0.C
-        Phi[sk, iy] = -Bkh
-        Phi[sk, ir] = Bkh
-        Phi[sk, iu] = -d.Lk[:, 0]
-        Ah = G.A + d.L @ G.C
-        Phi[so, so] = Ah
-        Phi[so, iu] = G.B[:, 0]
-        Phi[so, iy] = -d.L[:, 0]
-        # xq+ = Aq xq + Bq f ; xh+ = Ah xh + Bh f, with f = Cout[0] v
-        Phi[sq, :] = np.outer(Q.B[:, 0], Cout[0])
-        Phi[sq, sq] += Q.A
-        Phi[sh, :] = np.outer(H.B[:, 0], Cout[0])
-        Phi[sh, sh] += H.A
-        self._Cout = Cout
-        self._Phi = Phi
+        m = stepper_matrices(d)
+        self.n, n = m["n"], m["n"]
+        self._iy, self._ir, self._iu = m["iy"], m["ir"], m["iu"]
+        self._Cout, self._Phi = m["Cout"], m["Phi"]
         self._v = [np.zeros(n + 3), np.zeros(n + 3)]
         self._x_next = [self._v[1][:n], self._v[0][:n]]  # views: x^+ of buffer i goes to the other
-        self._sq = sq
-        self._skoq = slice(0, nk + no + nq)  # K0 block, observer and Q: zeroed by 'k_reset'
-        self._so = so
+        self._sq, self._so, self._skoq = m["sq"], m["so"], m["skoq"]  # 'k_reset' zeroes skoq
         #: 'bumpless' re-seeds the observer at x_o = c y with C c = 1 (C = [1, 0]: position y, at rest)
-        self._xo_seed = G.C[0] / float(G.C[0] @ G.C[0])
-        self._qd = float(Q.D[0, 0])
+        self._xo_seed = m["xo_seed"]
+        self._qd = m["qd"]
         self._out = np.zeros(4)
         self._cur = 0
         self.result = StepResult()
         self.k = 0
         self.bad_measurements = 0
         self.saturated = 0
+        self.evidence_holds = 0  #: calls of hold_evidence that started or extended a hold
         self.reset()
 
     # ----------------------------------------------------------------------------------------
     def reset(self) -> None:
-        """Zero all states (ball assumed at the operating point) and the switch."""
+        """Zero all states (ball assumed at the operating point), the statistics and the switch."""
         for v in self._v:
             v[:] = 0.0
         self.switch.reset()
         self.q_gain = 0.0
         self.k = 0
+        self.energy = 0.0  # energy statistic e
+        self._ref_prev = 0.0
+        self._gate_until_k = 0
+        self._hold_until_k = 0
         self.result.current_A = self.current_op_A
         self.result.switch_on = False
+
+    def hold_evidence(self, n_samples: int) -> None:
+        """Once per late event: the loop itself was late (``n_samples`` missed or late samples, a
+        stall event). For the next ``evidence_hold_s`` plus ``n_samples`` samples neither
+        statistic can switch q on, the energy is frozen and a switch-back waits (the states,
+        the observer, H and Q keep running). Extends a running hold; n_samples <= 0: nothing.
+        Scalar, allocates nothing."""
+        if n_samples > 0:
+            until = self.k + self._hold_n + n_samples
+            if until > self._hold_until_k:
+                self._hold_until_k = until
+                self.evidence_holds += 1
+
+    @property
+    def held(self) -> bool:
+        """An evidence hold (:meth:`hold_evidence`) is running."""
+        return self.k < self._hold_until_k
+
+    @property
+    def last_cause(self) -> str:
+        """Why the switch last changed, one of :data:`~gimc_ros.control.detector.CAUSES`
+        (meanings: docs/detection.md); 'reset' until the first change."""
+        return self.switch.last_cause
+
+    @property
+    def last_cause_abs_r(self) -> float:
+        """|r| (m) at the sample of the last switch change."""
+        return self.switch.last_abs_r
+
+    @property
+    def last_cause_energy(self) -> float:
+        """Energy statistic e (m^2) at the sample of the last switch change."""
+        return self.switch.last_energy
+
+    @property
+    def last_cause_t_s(self) -> float:
+        """Stepper time (s since start or reset) of the last switch change."""
+        return self.switch.last_t_s
+
+    energy_threshold = property(lambda self: self.switch.energy_threshold, doc="E_th (m^2)")
+    step_threshold = property(lambda self: self.switch.step_threshold, doc="J_step (m)")
 
     @property
     def switch_init(self) -> str:
@@ -222,14 +212,27 @@ class GimcStepper:
 
     @threshold.setter
     def threshold(self, value: float) -> None:
-        if not (value > 0 and math.isfinite(value)):
-            raise ValueError(f"threshold {value!r} must be finite and > 0")
-        self.switch.threshold = float(value)
+        self.switch.set_thresholds(threshold=value)
 
     def set_rule(self, rule: str) -> None:
         """Change the switch rule (re-arms the switch: it starts off)."""
         sw = self.switch
-        self.switch = Switch(sw.threshold, rule, sw.off_ratio, sw.dwell_s, sw.probe_s, sw.max_dwell_s)
+        self._switch_kw.update(probe_s=sw.probe_s, max_dwell_s=sw.max_dwell_s,
+                               energy_threshold=sw.energy_threshold)
+        self.switch = Switch(sw.threshold, rule, sw.off_ratio, sw.dwell_s, **self._switch_kw)
+
+    def set_detector(self, detector: str) -> None:
+        """Change the detection statistics (:data:`DETECTORS`; 'combined' with the design's E_th
+        and J_step); re-arms the switch like :meth:`set_rule`."""
+        if detector not in DETECTORS:
+            raise ValueError(f"detector {detector!r} is not one of {DETECTORS}")
+        d = self.design
+        comb = detector == "combined"
+        self._switch_kw.update(energy_threshold=d.energy_threshold if comb else math.inf,
+                               step_threshold=d.step_threshold if comb else None)
+        self.detector = detector
+        sw = self.switch
+        self.switch = Switch(sw.threshold, sw.rule, sw.off_ratio, sw.dwell_s, **self._switch_kw)
 
     def set_mode(self, mode: str) -> None:
         if mode not in MODES:
@@ -254,7 +257,10 @@ class GimcStepper:
         return DSS(A, B, Cm, D, self.dt)
 
     # ----------------------------------------------------------------------------------------
+    # long: the once-per-sample path in one frame (no Python calls)
     def step(self, gap_m: float, reference_m: float = 0.0) -> StepResult:
+        """Once per sample: f (4), r (6), the energy, the switch (7), u = u0 + g q (5); allocates
+        nothing (``tests/test_core_gimc.py``, ``tests/test_core_detection.py``)."""
         res = self.result
         if not (self.gap_lo_m <= gap_m <= self.gap_hi_m):  # NaN fails too
             self.bad_measurements += 1
@@ -270,16 +276,35 @@ class GimcStepper:
         r = float(out[1])
         q = float(out[2])
         abs_r = r if r >= 0.0 else -r
-        t = self.k * self.dt
+        k = self.k
+        t = k * self.dt
+        # set-point gate: a commanded move excites the nonlinearity the linear residual cannot
+        # tell from a fault (docs/detection.md)
+        dref = reference_m - self._ref_prev
+        self._ref_prev = reference_m
+        if dref > self.gate_step_m or dref < -self.gate_step_m:
+            self._gate_until_k = k + self._gate_n
+        gated = k < self._gate_until_k
+        held = k < self._hold_until_k
+        armed = k >= self._arm_k
+        e = self.energy
+        if armed and not gated and not held:
+            dfr = f - r
+            e = e + self._a_e * (dfr * dfr - e)
+            self.energy = e
         mode = self.mode
         if mode == "auto":
-            on = self.switch.update(abs_r, t) if self.k >= self._arm_k else False
+            sw = self.switch
+            if not armed or (held and not sw.on):
+                on = sw.on  # a hold: nothing counts toward switching on
+            else:
+                on = sw.update(abs_r, t, e, gated or held)
         else:
             on = mode == "k"
         # once per switch-on, and only from the loop fully on K0 (g = 0): a switch-on in the
         # middle of a ramp back keeps the states (a reset with q partly applied would kick);
         # not at sample 0 (mode 'k' from start or reset: the states are fresh already)
-        if on and not self.result.switch_on and self._init and self.q_gain == 0.0 and self.k:
+        if on and not res.switch_on and self._init and self.q_gain == 0.0 and k:
             if self._init >= 2:
                 if self._init == 2:  # k_reset: K from zero state (H keeps its state)
                     v[self._skoq] = 0.0
@@ -307,12 +332,15 @@ class GimcStepper:
         v[self._iu] = u
         np.dot(self._Phi, v, out=self._x_next[self._cur])
         self._cur ^= 1
-        self.k += 1
+        self.k = k + 1
         self.q_gain = g
         res.current_A = self.current_op_A + u
         res.residual_f = f
         res.residual_r = r
         res.abs_r = abs_r
+        res.energy = e
+        res.gated = gated
+        res.held = held
         res.switch_on = on
         return res
 
@@ -345,6 +373,7 @@ class LtiStepper:
         self.saturated = 0
 
     def step(self, gap_m: float, reference_m: float = 0.0) -> StepResult:
+        """Once per sample: u = K e; allocates nothing."""
         res = self.result
         if not (self.gap_lo_m <= gap_m <= self.gap_hi_m):
             self.bad_measurements += 1
