@@ -8,7 +8,7 @@ import pytest
 from gimc_ros.cli.main import main
 from gimc_ros.control.design import GimcDesign, load_latency_budget, load_threshold
 from gimc_ros.experiments.scenarios import SCENARIOS
-from gimc_ros.sim.closedloop import Scenario, metrics, simulate
+from gimc_ros.sim.closedloop import LEGACY, Scenario, metrics, simulate
 
 
 @pytest.fixture(scope="module")
@@ -48,12 +48,20 @@ def test_stability_k0_oscillates_k_unaffected_gimc_switches_and_recovers(results
 def test_hard_switch_from_running_states_is_dangerous_k_reset_and_ramp_are_not():
     """Switch-on with q applied at once, from the states that ran while K0 had the faulty loop,
     throws the ball into the magnet in the perturbed run; the same hard switch with the states
-    re-initialised (the default, K from zero state) does not, nor does a ramp with Q reset."""
+    re-initialised (the default, K from zero state) does not, nor does a ramp with Q reset.
+
+    Issue 12: measured with the |r|-only detector (``LEGACY``: switch at 0.529 s, touch at
+    0.538 s). The combined detector, now the default, switches 24 ms earlier (0.505 s), when
+    the states hold less of the fault's history: the same hard 'running' switch then peaks at
+    0.93 A and does not touch (against 0.68 A for the default init), so it is asserted below
+    only as worse than the default, not as a touch."""
     d, thr, s = GimcDesign.build(), load_threshold(), SCENARIOS["perturbed_step"]
-    hard = metrics(simulate(d, "GIMC_detector", s, thr, ramp_s=0.0, switch_init="running"), s)
+    hard = metrics(simulate(d, "GIMC_detector", s, thr, ramp_s=0.0, switch_init="running", **LEGACY), s)
+    hard_now = metrics(simulate(d, "GIMC_detector", s, thr, ramp_s=0.0, switch_init="running"), s)
     default = metrics(simulate(d, "GIMC_detector", s, thr), s)
     soft = metrics(simulate(d, "GIMC_detector", s, thr, ramp_s=0.1, switch_init="q_reset"), s)
     assert any(kind == "touch" for _, kind in hard["contact_events"])
+    assert hard_now["current_max_A"] > 1.2 * default["current_max_A"]
     for m in (default, soft):
         assert m["contact_events"] == [] and m["current_max_A"] < hard["current_max_A"]
         assert m["levitated"] and not m["oscillating"]

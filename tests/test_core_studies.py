@@ -60,7 +60,12 @@ def test_fault_table(design):
         assert g["detected"] and g["survives"], f
         assert res[f]["K"]["survives"], f
     assert not res["delay 1.5 ms"]["K0"]["survives"] and not res["delay 3 ms"]["K0"]["survives"]
-    assert not res["sensor gain 0.9"]["GIMC_detector"]["detected"]  # a scale error f cannot see at rest
+    # a scale error |r| cannot see at rest: the |r|-only detector (before issue 12) misses it
+    assert not res["sensor gain 0.9"]["GIMC_legacy"]["detected"]
+    # issue 12: the combined default sees the jump of the measurement at the fault instant
+    # (measured: switch at 0.500 s, peak deviation 1.16 mm, the K response, against 0.67 mm)
+    assert res["sensor gain 0.9"]["GIMC_detector"]["detected"]
+    assert res["sensor gain 0.9"]["GIMC_detector"]["survives"]
 
 
 def test_sweep_subset(design):

@@ -6,10 +6,13 @@ q never applied (so r is what the detector sees before any switch): the sensor-n
 every seed in ``SEEDS``, the reference move the service sees (the 1 mm step, gap 5 -> 6 mm), and the loop
 latencies 0 and the latency budget (|r| grows with the latency, so the two ends bound it). J_th = ``MARGIN`` x that maximum.
 
-Measured limitation: moving the ball *up* by 1 mm (6 -> 5 mm, or 5 -> 4 mm) excites the magnet's
-nonlinearity much more, |r| up to about 1.3e-4, three times J_th: such a move switches to K
-(safe, K is the robust controller, but K0's performance is lost until the switch is reset). A
-fixed threshold on a linear-model residual cannot tell a 1 mm nonlinear excursion from a fault.
+Measured limitation of |r| alone: moving the ball *up* by 1 mm (6 -> 5 mm, or 5 -> 4 mm) excites
+the magnet's nonlinearity much more, |r| up to about 1.4e-4, three times J_th. The combined
+detector's set-point gate handles it: :func:`calibrate_detector` gives, by (7) over the nominal
+runs of :data:`DETECTOR_PROFILES` (sensor noise, at rest and +-1 mm moves both ways and back,
+seeds ``SEEDS``, latencies 0 and the budget), E_th = ``MARGIN`` x the largest energy statistic and
+J_step = ``MARGIN`` x the largest |r| inside the set-point gates; ``gimc design`` stores both in
+the artefact (registered with :func:`gimc_ros.control.design.register_detector_calibrator`).
 
 Scale: f is a prediction error of the gap in metres (M~ has unit feed-through), and r is its
 2 Hz low-pass, so J_th is a few tens of micrometres. The paper's 4.5e-5 is of the same order,
@@ -19,7 +22,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..control.design import GimcDesign
+from ..control.design import GimcDesign, register_detector_calibrator
+from ..control.detector import ENERGY_TAU_S, GATE_S
 from ..sim.closedloop import Scenario, metrics, simulate
 from .scenarios import SCENARIOS
 
@@ -36,9 +40,54 @@ def nominal_max_abs_r(design: GimcDesign, latencies_s=(0.0,), seeds=SEEDS) -> fl
     for lat in latencies_s:
         for seed in seeds:
             tr = simulate(design, "GIMC_detector", CALIBRATION, threshold=1.0, latency_s=lat,
-                          seed=seed)
+                          seed=seed, detector="residual")
             worst = max(worst, float(np.max(np.abs(tr.r))))
     return worst
+
+
+#: nominal reference profiles for :func:`calibrate_detector`: (name, step_m, step time s, back time s)
+DETECTOR_PROFILES = (("rest", 0.0, None, None), ("down 1 mm", 1e-3, 0.6, None), ("up 1 mm", -1e-3, 0.6, None),
+                     ("down 1 mm and back", 1e-3, 0.6, 1.5), ("up 1 mm and back", -1e-3, 0.6, 1.5))
+DETECTOR_RUN_S = 2.5
+
+
+def nominal_detector_run(design: GimcDesign, profile, seed: int, latency_s: float = 0.0, **kw):
+    """One nominal run of a :data:`DETECTOR_PROFILES` profile with GIMC held on K0 (thresholds
+    that never fire): the trace carries r, the energy statistic and the gate."""
+    name, step_m, t_step, t_back = profile
+    sc = Scenario(name, "", DETECTOR_RUN_S, t_step, [], 0.0)
+    kw = dict(dict(rule="latched", energy_threshold=float("inf"), step_threshold=1.0), **kw)
+    return simulate(design, "GIMC_detector", sc, 1.0, latency_s=latency_s, seed=seed,
+                    step_m=step_m if step_m else 1e-3, step_back_s=t_back, **kw)
+
+
+def nominal_detector_peaks(design: GimcDesign, latencies_s=(0.0,), seeds=SEEDS,
+                           profiles=DETECTOR_PROFILES, arm_after_s: float = 0.5) -> dict:
+    """Largest energy statistic, |r| inside and |r| outside the set-point gates, after arming."""
+    e = r_in = r_out = 0.0
+    for lat in latencies_s:
+        for seed in seeds:
+            for prof in profiles:
+                tr = nominal_detector_run(design, prof, seed, lat)
+                w = tr.t_s >= arm_after_s - 1e-12
+                a = np.abs(tr.r)
+                e = max(e, float(np.max(tr.energy[w])))
+                if np.any(w & tr.gated):
+                    r_in = max(r_in, float(np.max(a[w & tr.gated])))
+                r_out = max(r_out, float(np.max(a[w & ~tr.gated])))
+    return {"max_energy": e, "max_abs_r_in_gate": r_in, "max_abs_r_outside_gate": r_out}
+
+
+def calibrate_detector(design: GimcDesign, budget_s: float, margin: float = MARGIN,
+                       seeds=SEEDS) -> dict:
+    """E_th and J_step by (7) (see the module docstring)."""
+    pk = nominal_detector_peaks(design, (0.0, budget_s), seeds)
+    return {"energy_threshold": margin * pk["max_energy"], "step_threshold": margin * pk["max_abs_r_in_gate"],
+            **pk, "margin": margin, "latencies_s": [0.0, budget_s], "seeds": list(seeds),
+            "energy_tau_s": ENERGY_TAU_S, "gate_s": GATE_S, "profiles": [p[0] for p in DETECTOR_PROFILES]}
+
+
+register_detector_calibrator(lambda designs, budget_s: calibrate_detector(GimcDesign.build(designs), budget_s))
 
 
 def calibrate_threshold(design: GimcDesign, budget_s: float, margin: float = MARGIN) -> dict:

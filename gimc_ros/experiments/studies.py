@@ -6,7 +6,7 @@ delay x mass survival sweep, and the Bode plots of K0, K and Q (Fig. 5).
 """
 from __future__ import annotations
 
-import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -15,24 +15,29 @@ from ..control.design import GimcDesign, load_artefact, load_threshold
 from ..control.plant import PERTURBED_DELAY_S, PERTURBED_MASS_KG, STABILITY_DELAY_S, TS_S
 from ..sim.closedloop import Scenario, metrics, simulate
 from .calibration import MARGIN
+from .detection import FINE_DELAYS_S, FINE_MASSES_KG, detection_study, stall_study
 from .scenarios import SCENARIOS, run_scenarios
-from .tables import fmt, scenario_table
+from .tables import fmt, scenario_table, write_study
 
 SETTLE_BAND_M = 20e-6  #: settling band after a fault: 2 % of the 1 mm step
 
-#: switching strategies compared by :func:`switching_study` (keyword arguments of GimcStepper)
+#: switching strategies compared by :func:`switching_study` (keyword arguments of GimcStepper;
+#: 'residual': the |r|-only detector of the paper, 'combined' the default, docs/detection.md)
 STRATEGIES = {
-    "paper: memoryless, hard": dict(rule="memoryless", ramp_s=0.0, switch_init="running"),
-    "latched, hard": dict(rule="latched", ramp_s=0.0, switch_init="running"),
-    "hysteresis+dwell, hard": dict(rule="hysteresis", ramp_s=0.0, switch_init="running"),
-    "latched, Q running, ramp 0.1 s": dict(rule="latched", ramp_s=0.1, switch_init="running"),
-    "latched, Q reset, ramp 0.1 s": dict(rule="latched", ramp_s=0.1, switch_init="q_reset"),
-    "latched, K reset, ramp 0.1 s": dict(rule="latched", ramp_s=0.1, switch_init="k_reset"),
-    "latched, K reset, hard": dict(rule="latched", ramp_s=0.0, switch_init="k_reset"),
-    "latched, bumpless, hard (default)": dict(rule="latched", ramp_s=0.0, switch_init="bumpless"),
-    "backoff, bumpless, hard": dict(rule="backoff", ramp_s=0.0, switch_init="bumpless"),
+    "paper: memoryless, hard": dict(rule="memoryless", ramp_s=0.0, switch_init="running", detector="residual"),
+    "latched, hard": dict(rule="latched", ramp_s=0.0, switch_init="running", detector="residual"),
+    "hysteresis+dwell, hard": dict(rule="hysteresis", ramp_s=0.0, switch_init="running", detector="residual"),
+    "latched, Q running, ramp 0.1 s": dict(rule="latched", ramp_s=0.1, switch_init="running", detector="residual"),
+    "latched, Q reset, ramp 0.1 s": dict(rule="latched", ramp_s=0.1, switch_init="q_reset", detector="residual"),
+    "latched, K reset, ramp 0.1 s": dict(rule="latched", ramp_s=0.1, switch_init="k_reset", detector="residual"),
+    "latched, K reset, hard": dict(rule="latched", ramp_s=0.0, switch_init="k_reset", detector="residual"),
+    "latched, bumpless, hard (before issue 12)": dict(rule="latched", ramp_s=0.0, switch_init="bumpless",
+                                                      detector="residual"),
+    "backoff, bumpless, hard": dict(rule="backoff", ramp_s=0.0, switch_init="bumpless", detector="residual"),
+    "combined: latched, bumpless, hard": dict(rule="latched", ramp_s=0.0, switch_init="bumpless"),
+    "combined: evidence, bumpless, hard (default)": dict(rule="evidence", ramp_s=0.0, switch_init="bumpless"),
 }
-DEFAULT_STRATEGY = "latched, bumpless, hard (default)"
+DEFAULT_STRATEGY = "combined: evidence, bumpless, hard (default)"
 HARD_STRATEGY = "paper: memoryless, hard"
 
 
@@ -129,12 +134,12 @@ def calibration_study(design: GimcDesign, threshold: float, out: Path | None = N
     crosses the threshold) and detection delay (fault at 0.5 s, K0 in the loop) over a range of
     thresholds; J_th by (7) from the offline runs and, if given, from a recording."""
     nom = Scenario("nominal", "", 2.0, 0.2, [], 0.0)
-    peaks = np.array([np.max(np.abs(simulate(design, "GIMC_detector", nom, 1.0, seed=s).r)) for s in seeds])
+    peaks = np.array([np.max(np.abs(simulate(design, "GIMC_detector", nom, 1.0, seed=s, detector="residual").r)) for s in seeds])
     far = [float(np.mean(peaks > th)) for th in CAL_THRESHOLDS]
     delays = {}
     for fname, faults in DETECTION_FAULTS.items():
         sc = Scenario(fname, "", 2.5, None, faults, 0.5)
-        r = np.abs(simulate(design, "GIMC_detector", sc, 1.0, seed=1).r)
+        r = np.abs(simulate(design, "GIMC_detector", sc, 1.0, seed=1, detector="residual").r)
         t = np.arange(len(r)) * TS_S
         row = []
         for th in CAL_THRESHOLDS:
@@ -218,7 +223,7 @@ def fault_study(design: GimcDesign, threshold: float, out: Path | None = None) -
     """Which faults GIMC detects and survives, against K0 and K (ball at X, fault at 0.5 s)."""
     res = {}
     for fname, faults in FAULTS.items():
-        sc = Scenario(fname, "", 3.0, None, faults, 0.5, ("K0", "K", "GIMC_detector"))
+        sc = Scenario(fname, "", 3.0, None, faults, 0.5, ("K0", "K", "GIMC_legacy", "GIMC_detector"))
         row = {}
         for c in sc.controllers:
             m = metrics(simulate(design, c, sc, threshold), sc)
@@ -231,19 +236,21 @@ def fault_study(design: GimcDesign, threshold: float, out: Path | None = None) -
                       "switch_s": after[0] if after else None}
         res[fname] = row
     if out is not None:
-        lines = ["| fault (at 0.5 s) | K0 | K | GIMC detects | GIMC survives | GIMC switch (s) | peak dev K0 / K / GIMC (mm) |",
-                 "|---|---|---|---|---|---|---|"]
+        lines = ["| fault (at 0.5 s) | K0 | K | GIMC detects | GIMC survives | GIMC switch (s) | |r| only: detects "
+                 "/ survives / switch (s) | peak dev K0 / K / |r| only / GIMC (mm) |", "|---|---|---|---|---|---|---|---|"]
         sv = lambda r: "survives" if r["survives"] else ("oscillates" if r["levitated"] else "falls/touches")
         for fname, row in res.items():
-            g = row["GIMC_detector"]
+            g, o = row["GIMC_detector"], row["GIMC_legacy"]
             lines.append(f"| {fname} | {sv(row['K0'])} | {sv(row['K'])} | {g['detected']} | {g['survives']} | "
-                         f"{fmt(g['switch_s'], '.3f')} | " + " / ".join(f"{row[c]['max_abs_deviation_m'] * 1e3:.2f}"
-                                                             for c in ("K0", "K", "GIMC_detector")) + " |")
+                         f"{fmt(g['switch_s'], '.3f')} | {o['detected']} / {o['survives']} / {fmt(o['switch_s'], '.3f')} | "
+                         + " / ".join(f"{row[c]['max_abs_deviation_m'] * 1e3:.2f}"
+                                      for c in ("K0", "K", "GIMC_legacy", "GIMC_detector")) + " |")
         lines.append("")
         lines.append("Sensor gain and bias faults move the true gap by design (the loop regulates the "
                      "*measured* gap). A bias step is seen only through the transient it causes (|r| "
                      "crosses J_th briefly); a constant bias or a gain error at rest is indistinguishable "
-                     "from a set-point change, so the residual cannot see it.")
+                     "from a set-point change, so |r| cannot see it; the combined detector's energy sees "
+                     "the jump of the measurement at the fault instant (GIMC_legacy: |r| only, latched).")
         _write(out, "faults", res, lines)
     return res
 
@@ -253,25 +260,37 @@ SWEEP_DELAYS_S = tuple(round(0.25e-3 * i, 6) for i in range(13))  # 0 .. 3 ms
 SWEEP_MASSES_KG = (0.15, 0.2, 0.25, 0.3, 0.357, 0.4, 0.45)
 
 
+def _sweep_cell(args) -> list[bool]:
+    design, threshold, ctrls, m, d = args
+    sc = Scenario("sweep", "", 3.0, None, [(0.5, "mass_kg", m), (0.5, "delay_s", d)], 0.5, ctrls)
+    out = []
+    for c in ctrls:
+        mm = metrics(simulate(design, c, sc, threshold), sc)
+        out.append(mm["levitated"] and not mm["oscillating"])
+    return out
+
+
 def sweep_study(design: GimcDesign, threshold: float, out: Path | None = None,
-                delays_s=SWEEP_DELAYS_S, masses_kg=SWEEP_MASSES_KG) -> dict:
+                delays_s=SWEEP_DELAYS_S, masses_kg=SWEEP_MASSES_KG, name: str = "sweep") -> dict:
     """Survive (ball levitated, oscillation decayed) / fail for K0, K and GIMC with detector
-    over delay x mass, both applied at 0.5 s to a ball levitating at X, 3 s runs."""
-    ctrls = ("K0", "K", "GIMC_detector")
-    grid = {c: np.zeros((len(masses_kg), len(delays_s)), dtype=bool) for c in ctrls}
-    for i, m in enumerate(masses_kg):
-        for j, d in enumerate(delays_s):
-            sc = Scenario("sweep", "", 3.0, None, [(0.5, "mass_kg", m), (0.5, "delay_s", d)], 0.5, ctrls)
-            for c in ctrls:
-                mm = metrics(simulate(design, c, sc, threshold), sc)
-                grid[c][i, j] = mm["levitated"] and not mm["oscillating"]
+    over delay x mass, both applied at 0.5 s to a ball levitating at X, 3 s runs (GIMC_legacy:
+    the |r|-only detector before issue 12)."""
+    ctrls = ("K0", "K", "GIMC_legacy", "GIMC_detector")
+    from concurrent.futures import ProcessPoolExecutor
+
+    cells = [(design, threshold, ctrls, m, d) for m in masses_kg for d in delays_s]
+    with ProcessPoolExecutor(max_workers=min(2, os.cpu_count() or 1)) as ex:  # 2 cores: ~2x
+        flat = list(ex.map(_sweep_cell, cells, chunksize=4))
+    grid = {c: np.array([f[k] for f in flat], dtype=bool).reshape(len(masses_kg), len(delays_s))
+            for k, c in enumerate(ctrls)}
     res = {"delays_s": list(delays_s), "masses_kg": list(masses_kg),
            "survives": {c: g.tolist() for c, g in grid.items()},
-           "gimc_survives_where_k_survives": bool(np.all(grid["GIMC_detector"] | ~grid["K"]))}
+           "gimc_survives_where_k_survives": bool(np.all(grid["GIMC_detector"] | ~grid["K"])),
+           "legacy_survives_where_k_survives": bool(np.all(grid["GIMC_legacy"] | ~grid["K"]))}
     if out is not None:
         import matplotlib.pyplot as plt
 
-        fig, ax = plt.subplots(1, 3, figsize=(13, 4), sharey=True)
+        fig, ax = plt.subplots(1, len(ctrls), figsize=(17, 4), sharey=True)
         for a, c in zip(ax, ctrls):
             a.imshow(grid[c], origin="lower", cmap="RdYlGn", vmin=0, vmax=1, aspect="auto",
                      extent=(delays_s[0] * 1e3 - 0.125, delays_s[-1] * 1e3 + 0.125, -0.5, len(masses_kg) - 0.5))
@@ -280,7 +299,7 @@ def sweep_study(design: GimcDesign, threshold: float, out: Path | None = None,
             a.set_yticks(range(len(masses_kg)), [f"{m:g}" for m in masses_kg])
         ax[0].set_ylabel("mass (kg)")
         fig.tight_layout()
-        fig.savefig(out / "sweep.png", dpi=110)
+        fig.savefig(out / f"{name}.png", dpi=110)
         plt.close(fig)
         lines = []
         for c in ctrls:
@@ -290,8 +309,9 @@ def sweep_study(design: GimcDesign, threshold: float, out: Path | None = None,
             for i, m in enumerate(masses_kg):
                 lines.append(f"| {m:g} | " + " | ".join("S" if v else "x" for v in grid[c][i]) + " |")
             lines.append("")
-        lines.append(f"GIMC survives wherever K survives: {res['gimc_survives_where_k_survives']}")
-        _write(out, "sweep", res, lines)
+        lines.append(f"GIMC survives wherever K survives: {res['gimc_survives_where_k_survives']} "
+                     f"(|r| only: {res['legacy_survives_where_k_survives']})")
+        _write(out, name, res, lines)
     return res
 
 
@@ -336,13 +356,17 @@ def scenario_study(design: GimcDesign, threshold: float, out: Path | None = None
     return res
 
 
+def fine_sweep_study(design: GimcDesign, threshold: float, out: Path | None = None) -> dict:
+    """The sweep on the finer grid of issue 12: 0-3 ms step 0.25 x 0.15-0.5 kg step 0.025 (195 cells)."""
+    return sweep_study(design, threshold, out, FINE_DELAYS_S, FINE_MASSES_KG, name="sweep_fine")
+
+
 STUDIES = {"scenarios": scenario_study, "switching": switching_study, "calibration": calibration_study, "faults": fault_study,
-           "sweep": sweep_study, "bode": bode_study}
+           "sweep": sweep_study, "bode": bode_study, "detection": detection_study, "sweep_fine": fine_sweep_study,
+           "stall": stall_study}
 
 
-def _write(out: Path, name: str, res: dict, lines: list[str]) -> None:
-    (out / f"{name}.json").write_text(json.dumps(res, indent=2))
-    (out / f"{name}.md").write_text("\n".join(lines) + "\n")
+_write = write_study
 
 
 def run(names, out: Path, recording: Path | None = None) -> dict:

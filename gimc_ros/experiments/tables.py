@@ -17,3 +17,12 @@ def scenario_table(mets: dict) -> str:
                      f"{fmt(m['rise_time_s']):>7s} {fmt(m['settling_time_s']):>8s} {m['iae']:9.3e} "
                      f"{m['max_abs_deviation_m'] * 1e3:11.3f} {m['peak_abs_r']:9.2e}  {[round(t, 4) for t in m['switch_times_s'][:4]]}")
     return "\n".join(lines)
+
+
+def write_study(out, name: str, res: dict, lines: list[str]) -> None:
+    """``out/NAME.json`` (the results) and ``out/NAME.md`` (the table)."""
+    import json
+    from pathlib import Path
+
+    Path(out, f"{name}.json").write_text(json.dumps(res, indent=2))
+    Path(out, f"{name}.md").write_text("\n".join(lines) + "\n")

@@ -3,7 +3,9 @@ with the timing model of the ROS service (a command takes effect ``latency_s`` a
 and the metrics every study and the live demo report.
 
 Controllers: ``K0`` and ``K`` alone, ``GIMC`` (Fig. 1, q always applied) and ``GIMC_detector``
-(Fig. 2, with H and the switch). Metrics are computed on the evaluation window of the scenario
+(Fig. 2, with H and the switch: the stepper's defaults, i.e. the combined detector and the
+'evidence' rule; ``**LEGACY`` gives the detector before issue 12). Host stalls of the controller
+(``stalls``) model a loop that was late: docs/detection.md. Metrics are computed on the evaluation window of the scenario
 (from the step, or from the fault), from the true gap.
 """
 from __future__ import annotations
@@ -45,10 +47,23 @@ class Trace:
     switch: np.ndarray
     events: list
     saturated: int  #: commands clipped to the driver range (by the controller or the plant)
+    energy: np.ndarray | None = None  #: the detector's energy statistic (GIMC only)
+    gated: np.ndarray | None = None  #: detector in its set-point gate (GIMC only)
+    held: np.ndarray | None = None  #: evidence hold after a stall (GIMC only)
+
+
+#: the detector before issue 12: |r| > J_th only, latched (``simulate(..., **LEGACY)``)
+LEGACY = dict(detector="residual", rule="latched")
+#: stall models: 'skip' (the controller misses the stall's samples and resumes on the newest
+#: measurement: a stamp gap), 'backlog' (it resumes by stepping every queued measurement at
+#: once, only the last command reaching the plant: late stamps); the plant holds the last
+#: current meanwhile
+STALL_MODES = ("skip", "backlog")
 
 
 def make_controller(name: str, design: GimcDesign, threshold: float, **switch_kw):
-    """K0, K (plain), GIMC (q always on) or GIMC_detector (switch: the stepper's defaults)."""
+    """K0, K (plain), GIMC (q always on), GIMC_detector (switch: the stepper's defaults) or
+    GIMC_legacy (GIMC_detector with :data:`LEGACY`, the detector before issue 12)."""
     if name == "K0":
         return LtiStepper(design, "k0")
     if name == "K":
@@ -57,23 +72,45 @@ def make_controller(name: str, design: GimcDesign, threshold: float, **switch_kw
         return GimcStepper(design, threshold, mode="k")
     if name == "GIMC_detector":
         return GimcStepper(design, threshold, mode="auto", **switch_kw)
-    raise ValueError(f"controller {name!r} is not one of {CONTROLLERS}")
+    if name == "GIMC_legacy":
+        return GimcStepper(design, threshold, mode="auto", **{**LEGACY, **switch_kw})
+    raise ValueError(f"controller {name!r} is not one of {CONTROLLERS + ('GIMC_legacy',)}")
 
 
+def _stall_samples(stalls, n: int) -> np.ndarray:
+    """Per sample: 0 = the controller runs, 1 = stalled, 2 = first sample after a stall."""
+    st = np.zeros(n, dtype=np.int8)
+    for t0, dur in stalls:
+        k0, k1 = int(round(t0 / TS_S)), int(round((t0 + dur) / TS_S))
+        st[k0:min(k1, n)] = 1
+        if k1 < n:
+            st[k1] = 2
+    return st
+
+
+# long: the closed loop with faults, steps and stalls in one frame (read once per study)
 def simulate(design: GimcDesign, controller: str, scenario: Scenario, threshold: float,
              latency_s: float = 0.0, noise_std_m: float = 2e-6, seed: int = 1,
-             step_m: float = STEP_M, step_back_s: float | None = None, **switch_kw) -> Trace:
+             step_m: float = STEP_M, step_back_s: float | None = None, stalls=(),
+             stall_mode: str = "skip", hold_on_stall: bool = False, **switch_kw) -> Trace:
     """Closed loop: sample, step the controller, queue the command ``latency_s`` later (the
     timing model of the ROS service), integrate one sample. ``switch_kw`` go to
-    :class:`GimcStepper` (rule, ramp_s, switch_init, ...)."""
+    :class:`GimcStepper` (detector, rule, ramp_s, switch_init, ...). ``stalls``: (t_s,
+    duration_s) in which the controller does not run (:data:`STALL_MODES`); ``hold_on_stall``:
+    it calls ``hold_evidence(missed samples)`` when it resumes, as the controller node does."""
+    if stall_mode not in STALL_MODES:
+        raise ValueError(f"stall_mode {stall_mode!r} is not one of {STALL_MODES}")
     sim = MaglevSimulator(SimConfig(params=design.params, noise_std_m=noise_std_m, seed=seed))
     ctl = make_controller(controller, design, threshold, **switch_kw)
     n = int(round(scenario.duration_s / TS_S))
-    out = {k: np.zeros(n) for k in ("t", "gap", "ref", "cur", "cmd", "r", "f")}
-    sw = np.zeros(n, dtype=bool)
+    out = {k: np.zeros(n) for k in ("t", "gap", "ref", "cur", "cmd", "r", "f", "e")}
+    flags = {k: np.zeros(n, dtype=bool) for k in ("sw", "gated", "held")}
+    stalled = _stall_samples(stalls, n)
+    queue, missed = [], 0
     faults = sorted(scenario.faults)
     fi = 0
     X = design.params.gap_op_m
+    res = ctl.result
     for k in range(n):
         t = k * TS_S
         while fi < len(faults) and faults[fi][0] <= t + 1e-12:
@@ -82,8 +119,20 @@ def simulate(design: GimcDesign, controller: str, scenario: Scenario, threshold:
         ref = step_m if scenario.step_time_s is not None and t >= scenario.step_time_s else 0.0
         if step_back_s is not None and t >= step_back_s:
             ref = 0.0
-        res = ctl.step(sim.measure(), ref)
-        sim.command(res.current_A, latency_s)
+        y = sim.measure()
+        if stalled[k] == 1:
+            missed += 1
+            if stall_mode == "backlog":
+                queue.append((y, ref))
+        else:
+            if stalled[k] == 2 and hold_on_stall and hasattr(ctl, "hold_evidence"):
+                ctl.hold_evidence(missed)
+            for yq, rq in queue:
+                ctl.step(yq, rq)
+            queue.clear()
+            missed = 0
+            res = ctl.step(y, ref)
+            sim.command(res.current_A, latency_s)
         out["t"][k] = t
         out["gap"][k] = sim.gap_m
         out["ref"][k] = X + ref
@@ -91,10 +140,14 @@ def simulate(design: GimcDesign, controller: str, scenario: Scenario, threshold:
         out["cmd"][k] = res.current_A
         out["r"][k] = getattr(res, "residual_r", 0.0)
         out["f"][k] = getattr(res, "residual_f", 0.0)
-        sw[k] = res.switch_on
+        out["e"][k] = getattr(res, "energy", 0.0)
+        flags["gated"][k] = getattr(res, "gated", False)
+        flags["held"][k] = getattr(res, "held", False)
+        flags["sw"][k] = res.switch_on
         sim.advance()
-    return Trace(out["t"], out["gap"], out["ref"], out["cur"], out["cmd"], out["r"], out["f"], sw,
-                 list(sim.events), sim.saturated_commands + ctl.saturated)
+    return Trace(out["t"], out["gap"], out["ref"], out["cur"], out["cmd"], out["r"], out["f"], flags["sw"],
+                 list(sim.events), sim.saturated_commands + ctl.saturated, out["e"], flags["gated"],
+                 flags["held"])
 
 
 def metrics(tr: Trace, scenario: Scenario, step_m: float = STEP_M) -> dict:

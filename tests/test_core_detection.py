@@ -1,0 +1,215 @@
+"""Issue 12: the energy statistic (second detector), the set-point gate, the 'evidence' rule that
+switches back to K0 when the fault clears, the evidence hold after a host stall, and the cause of
+the last switch (docs/detection.md)."""
+import math
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from gimc_ros.control.design import GimcDesign, load_detector_thresholds, load_latency_budget, load_threshold
+from gimc_ros.control.detector import CAUSES, Switch
+from gimc_ros.control.stepper import EVIDENCE_HOLD_S, GimcStepper
+from gimc_ros.experiments.calibration import DETECTOR_PROFILES, calibrate_detector
+from gimc_ros.sim.closedloop import LEGACY, Scenario, metrics, simulate
+
+
+@pytest.fixture(scope="module")
+def design():
+    return GimcDesign.build()
+
+
+def test_artefact_holds_the_second_thresholds_by_7(design):
+    th = load_detector_thresholds()
+    assert 0 < th["energy_threshold"] < 1e-9 and th["step_threshold"] > load_threshold()
+    assert design.energy_threshold == th["energy_threshold"] and design.step_threshold == th["step_threshold"]
+    cal = calibrate_detector(design, load_latency_budget(), seeds=(1,))
+    assert cal["energy_threshold"] == pytest.approx(th["energy_threshold"], rel=0.2)
+    assert cal["step_threshold"] == pytest.approx(th["step_threshold"], rel=0.2)
+    # outside the set-point gates |r| stays well below J_th: the gate removes the up-move alarms
+    assert cal["max_abs_r_outside_gate"] < 0.5 * load_threshold()
+
+
+def test_defaults_are_combined_and_evidence_and_the_old_detector_is_reachable(design):
+    st = GimcStepper(design, load_threshold())
+    assert st.detector == "combined" and st.switch.rule == "evidence"
+    assert st.energy_threshold == design.energy_threshold and st.step_threshold == design.step_threshold
+    old = GimcStepper(design, load_threshold(), **LEGACY)
+    assert math.isinf(old.energy_threshold) and old.step_threshold == load_threshold()
+    st.set_detector("residual")
+    assert math.isinf(st.energy_threshold)
+    st.set_detector("combined")
+    assert st.energy_threshold == design.energy_threshold
+    with pytest.raises(ValueError):
+        GimcStepper(design, load_threshold(), detector="psychic")
+
+
+def test_gated_alarm_uses_the_step_threshold_and_ignores_the_energy():
+    s = Switch(1.0, "latched", energy_threshold=1.0, step_threshold=3.0)
+    assert not s.update(2.0, 0.0, 5.0, gated=True)  # |r| above J_th but below J_step, energy frozen
+    assert s.update(0.1, 0.001, 1.5, gated=False) and s.last_cause == "energy"
+    s2 = Switch(1.0, "latched", step_threshold=3.0)
+    assert s2.update(3.5, 0.0, 0.0, gated=True) and s2.last_cause == "residual_gated"
+    assert Switch(2.0, step_threshold=1.0).step_threshold == 2.0  # never below J_th
+
+
+def test_evidence_rule_seen_and_unseen_paths_and_backoff():
+    dt = 1e-3
+    # seen: |r| stays above off_ratio J_th under K past settle_s, then drops: back quiet_s later
+    s = Switch(1.0, "evidence", quiet_s=0.5, settle_s=0.5, hold_s=5.0)
+    assert s.update(2.0, 0.0) and s.last_cause == "residual" and s.last_abs_r == 2.0
+    t = 0.0
+    while t < 1.0:
+        t += dt
+        assert s.update(0.8, t)
+    assert s.seen
+    on = [s.update(0.1, 1.0 + dt * i) for i in range(1, 700)]
+    assert on.index(False) == pytest.approx(500, abs=2) and s.last_cause == "evidence_quiet"
+    # unseen: the fault gave no evidence under K: K held for hold_s
+    u = Switch(1.0, "evidence", quiet_s=0.5, settle_s=0.5, hold_s=2.0)
+    u.update(2.0, 0.0)
+    on = [u.update(0.1, dt * i) for i in range(1, 3000)]
+    assert not u.seen and on.index(False) == pytest.approx(2000, abs=2) and u.last_cause == "probe"
+    # the fault back within probe_s of the switch back: the hold doubles
+    t0 = 2.1
+    assert u.update(2.0, t0) and u.backoff_factor == 2.0
+    on = [u.update(0.1, t0 + dt * i) for i in range(1, 5000)]
+    assert on.index(False) == pytest.approx(4000, abs=2)
+    assert {s.last_cause, u.last_cause} <= set(CAUSES)
+
+
+def test_step_hold_and_causes_allocate_nothing(design):
+    st = GimcStepper(design, load_threshold())
+    rng = np.random.default_rng(0)
+    gaps = (5e-3 + 2e-6 * rng.standard_normal(6000)).tolist()
+    refs = [1e-3 if (i // 300) % 2 else 0.0 for i in range(6000)]  # set-point moves: gate on and off
+    for g, r in zip(gaps[:1000], refs[:1000]):
+        st.step(g, r)
+    hot = list(zip(gaps[1000:], refs[1000:]))
+    tracemalloc.start()
+    base = tracemalloc.get_traced_memory()[0]
+    tracemalloc.reset_peak()
+    for i, (g, r) in enumerate(hot):
+        if i % 700 == 0:
+            st.hold_evidence(12)
+        st.step(g, r)
+        _ = (st.last_cause, st.last_cause_abs_r, st.last_cause_energy, st.held)
+    cur, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    assert cur - base < 512 and peak - base < 2048
+    assert math.isfinite(st.energy) and st.energy > 0 and st.evidence_holds >= 7
+
+
+def test_gate_follows_reference_moves(design):
+    st = GimcStepper(design, load_threshold(), gate_s=0.1)
+    flags = [st.step(5e-3, 1e-3 if k >= 600 else 0.0).gated for k in range(800)]
+    assert not any(flags[:600]) and all(flags[600:700]) and not any(flags[700:])
+    st2 = GimcStepper(design, load_threshold(), gate_s=0.1)
+    assert not any(st2.step(5e-3, 1e-6 * k).gated for k in range(800))  # a slow ramp is no move
+
+
+def test_hold_evidence_window_and_energy_freeze(design):
+    st = GimcStepper(design, load_threshold())
+    for _ in range(600):
+        st.step(5e-3)
+    st.hold_evidence(0)
+    assert not st.held and st.evidence_holds == 0
+    st.hold_evidence(10)
+    n = int(round(EVIDENCE_HOLD_S / st.dt)) + 10
+    e0 = st.energy
+    held, on = [], []
+    for k in range(n + 50):  # a 100 um wobble: an alarm at once without the hold
+        res = st.step(5e-3 + 1e-4 * (k % 2))
+        held.append(res.held)
+        on.append(res.switch_on)
+    assert all(held[:n]) and not any(held[n:]) and not any(on[:n])
+    assert st.energy > e0 and any(on[n:])  # after the hold the wobble counts again
+    assert st.last_cause in ("residual", "energy") and st.last_cause_t_s >= n * st.dt
+
+
+def test_the_limit_cycle_cell_is_caught_by_the_energy(design):
+    """(0.4 kg, 1.5 ms): K0 settles into an ~11 um limit cycle with |r| under J_th."""
+    sc = Scenario("cell", "", 3.0, None, [(0.5, "mass_kg", 0.4), (0.5, "delay_s", 1.5e-3)], 0.5)
+    today = metrics(simulate(design, "GIMC_detector", sc, load_threshold(), **LEGACY), sc)
+    st = GimcStepper(design, load_threshold())
+    new = metrics(simulate(design, "GIMC_detector", sc, load_threshold()), sc)
+    assert today["oscillating"] and not today["switch_times_s"]
+    assert new["levitated"] and not new["oscillating"] and new["switch_times_s"][0] < 0.7
+    assert st.last_cause == "reset"
+
+
+@pytest.mark.parametrize("seed", [201, 202])
+def test_no_false_alarm_on_nominal_moves_both_ways(design, seed):
+    for name, step_m, t_step, t_back in DETECTOR_PROFILES:
+        sc = Scenario(name, "", 2.5, t_step, [], 0.0)
+        tr = simulate(design, "GIMC_detector", sc, load_threshold(), seed=seed,
+                      step_m=step_m if step_m else 1e-3, step_back_s=t_back)
+        assert not tr.switch.any(), (name, seed)
+    # the |r|-only detector alarms on a 1 mm move up
+    tr = simulate(design, "GIMC_detector", Scenario("up", "", 2.5, 0.6, [], 0.0), load_threshold(),
+                  seed=seed, step_m=-1e-3, **LEGACY)
+    assert tr.switch.any()
+
+
+@pytest.mark.parametrize("mass, delay, seen", [(0.2, 2e-3, True), (0.357, 1.5e-3, False), (0.45, 0.0, True)])
+def test_switch_back_when_the_fault_clears(design, mass, delay, seen):
+    """Fault at 0.5 s, cleared at 3 s: back on K0 within 2.5 s (seen) or hold_s + 0.5 s (unseen) of the
+    clearing, 2 switches, and the switch back moves the ball less than the fault did."""
+    sc = Scenario("clear", "", 9.0, None, [(0.5, "mass_kg", mass), (0.5, "delay_s", delay),
+                                            (3.0, "mass_kg", 0.357), (3.0, "delay_s", 0.0)], 0.5)
+    tr = simulate(design, "GIMC_detector", sc, load_threshold())
+    m = metrics(tr, sc)
+    assert m["levitated"] and not m["oscillating"] and m["switches"] == 2 and not tr.switch[-1]
+    t_back = tr.t_s[np.flatnonzero(np.diff(tr.switch.astype(int)) == -1)[0] + 1]
+    assert t_back - 3.0 < (2.5 if seen else 5.5)
+    err = np.abs(tr.gap_m - tr.ref_m)
+    during = err[(tr.t_s >= 0.5) & (tr.t_s < 3.0)].max()
+    after = err[(tr.t_s >= t_back) & (tr.t_s < t_back + 1.0)].max()
+    assert after < during
+
+
+def test_a_persistent_fault_keeps_k(design):
+    """Mass fault (visible under K): one switch in 20 s. Delay fault (invisible under K): probes of
+    K0 5 s and then 10 s after the switch-ons: at most 5 switches in 20 s."""
+    for faults, n_max in (([(0.5, "mass_kg", 0.2), (0.5, "delay_s", 2e-3)], 1),
+                          ([(0.5, "delay_s", 1.5e-3)], 5)):
+        sc = Scenario("persist", "", 20.0, None, faults, 0.5)
+        tr = simulate(design, "GIMC_detector", sc, load_threshold())
+        m = metrics(tr, sc)
+        assert m["levitated"] and not m["oscillating"] and 1 <= m["switches"] <= n_max and tr.switch[-1]
+
+
+# -- host stalls (the evidence hold; the window from `gimc study stall`) ----------------------------
+def _stall(design, dur, mode, faults=(), **kw):
+    sc = Scenario("stall", "", 2.0, None, list(faults), 0.0)
+    tr = simulate(design, "GIMC_detector", sc, load_threshold(), stalls=[(1.0, dur)], stall_mode=mode, **kw)
+    return tr, metrics(tr, sc)
+
+
+@pytest.mark.parametrize("dur, mode", [(0.01, "skip"), (0.02, "skip"), (0.02, "backlog")])
+def test_a_host_stall_false_alarms_without_the_hold_and_not_with_it(design, dur, mode):
+    """Nominal plant at rest; the controller misses 10-20 ms (the plant holds the current). Measured
+    (gimc study stall): without the hold the combined detector switches (energy 1-5 x E_th), the
+    |r|-only one on the 20 ms backlog (|r| = 1.0 J_th); with hold_evidence it does not."""
+    tr, _ = _stall(design, dur, mode)
+    assert tr.switch.any()
+    if mode == "backlog":
+        assert _stall(design, dur, mode, **LEGACY)[0].switch.any()
+    tr, _ = _stall(design, dur, mode, hold_on_stall=True)
+    # held for EVIDENCE_HOLD_S + the missed samples of the stepper's own clock ('backlog' steps
+    # the missed ones at the resume instant, so fewer plant samples see the hold)
+    n = int(round(EVIDENCE_HOLD_S / 1e-3)) + (int(round(dur / 1e-3)) if mode == "skip" else 0)
+    assert not tr.switch.any() and tr.held.sum() == n
+
+
+@pytest.mark.parametrize("fault", ["delay", "table2"])
+@pytest.mark.parametrize("offset", [0.0, 0.02])
+def test_a_real_fault_at_or_after_a_stall_is_still_detected_within_0_3_s(design, fault, offset):
+    """The 1.5 ms delay and Table II (mass 0.197 kg + 1 ms) starting at the start (during) or at
+    the end (right after) of a 10 ms stall: switched on within 0.3 s of the fault (measured
+    0.20-0.24 s with the 0.2 s window over 5-20 ms stalls)."""
+    tf = 1.0 + offset
+    f = ([(tf, "delay_s", 1.5e-3)] if fault == "delay" else [(tf, "mass_kg", 0.197), (tf, "delay_s", 1e-3)])
+    tr, m = _stall(design, 0.01, "skip", f, hold_on_stall=True)
+    on = [t for t in m["switch_times_s"] if t >= 0.5]
+    assert on and 0.0 <= on[0] - tf < 0.3 and m["levitated"] and not m["oscillating"]
