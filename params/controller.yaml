@@ -11,13 +11,19 @@
     mode: auto
     # a finite float in [-0.002, 0.003] m: gap set-point as an offset from X = 5 mm (positive = bigger gap): 0.001 commands the 1 mm step
     reference_m: 0.0
-    # one of 'memoryless', 'latched', 'hysteresis', 'backoff': switch rule: memoryless (paper), latched, hysteresis, backoff; changing it re-arms the switch
-    rule: latched
+    # one of 'memoryless', 'latched', 'hysteresis', 'backoff', 'evidence': switch rule: evidence (back to K0 once the fault has cleared, docs/detection.md), memoryless (paper), latched (before issue 12), hysteresis, backoff; changing it re-arms the switch
+    rule: evidence
+    # one of 'combined', 'residual': detection statistics: 'combined' (|r| > J_th or energy > E_th, set-point gate), 'residual' (|r| > J_th only, before issue 12); changing it re-arms the switch
+    detector: combined
     # one of 'running', 'q_reset', 'k_reset', 'bumpless': what a switch-on does to the states: 'bumpless' (zero Q's, observer re-seeded at the measurement: f = q = 0, the command continuous), 'k_reset' (zero K0's, the observer's and Q's: K from zero state), 'q_reset' (zero Q's), 'running' (nothing, the paper's structure)
     switch_init: bumpless
     # a finite float in [0, 10] s: time over which q's gain moves between 0 and 1 on a switch
     ramp_s: 0.0
     # --- read-only (start-up only) ---
+    # a finite float in (0, 1e-06] m^2: E_th on the energy statistic (EWMA of (f - r)^2, tau 0.3 s); default: the calibrated value stored with the controllers
+    energy_threshold: 3.902436261681033e-11
+    # a finite float in [0, 2] s: after the loop was late (stamp gap, late stamp, plant stall): this long (+ the missed samples) no evidence switches on (hold_evidence; window by gimc study stall)
+    evidence_hold_s: 0.2
     # an int in [0, 99]: SCHED_FIFO priority of the measurement -> command thread (0: normal; refused without CAP_SYS_NICE / an rtprio limit: then a WARN and normal scheduling)
     rt_priority: 50
     # a finite float in [0.002, 0.5] s: no measurement for this long = measurements stale: noticed (counted, logged, ERROR on /diagnostics at once); the plant keeps the last command; must be below lost_peer_timeout_s

@@ -6,9 +6,10 @@ the ranges against an independent table.
 """
 from __future__ import annotations
 
+from ..control.design import load_detector_thresholds
 from ..control.detector import SWITCH_RULES
 from ..control.plant import NOMINAL
-from ..control.stepper import MODES, SWITCH_INITS
+from ..control.stepper import DETECTORS, EVIDENCE_HOLD_S, MODES, SWITCH_INITS
 from .params import ParamSpec
 
 INT32_MAX = 2**31 - 1
@@ -54,6 +55,7 @@ def plant_specs() -> list[ParamSpec]:
 
 
 def controller_specs(threshold: float) -> list[ParamSpec]:
+    dth = load_detector_thresholds()
     return [
         ParamSpec("threshold", threshold, "detector threshold J_th on |r| (m); default: the "
                   "calibrated value stored with the controllers", lo=0.0, hi=1e-2, lo_open=True, unit="m"),
@@ -61,8 +63,18 @@ def controller_specs(threshold: float) -> list[ParamSpec]:
                   "'k': q always applied (plain GIMC, y -> u map K)", "str", choices=MODES),
         ParamSpec("reference_m", 0.0, "gap set-point as an offset from X = 5 mm (positive = bigger "
                   "gap): 0.001 commands the 1 mm step", lo=-2e-3, hi=3e-3, unit="m"),
-        ParamSpec("rule", "latched", "switch rule: memoryless (paper), latched, hysteresis, backoff; changing "
-                  "it re-arms the switch", "str", choices=SWITCH_RULES),
+        ParamSpec("rule", "evidence", "switch rule: evidence (back to K0 once the fault has cleared, "
+                  "docs/detection.md), memoryless (paper), latched (before issue 12), hysteresis, "
+                  "backoff; changing it re-arms the switch", "str", choices=SWITCH_RULES),
+        ParamSpec("detector", "combined", "detection statistics: 'combined' (|r| > J_th or energy > "
+                  "E_th, set-point gate), 'residual' (|r| > J_th only, before issue 12); changing it "
+                  "re-arms the switch", "str", choices=DETECTORS),
+        ParamSpec("energy_threshold", dth["energy_threshold"], "E_th on the energy statistic (EWMA of "
+                  "(f - r)^2, tau 0.3 s); default: the calibrated value stored with the controllers",
+                  lo=0.0, hi=1e-6, lo_open=True, unit="m^2", read_only=True),
+        ParamSpec("evidence_hold_s", EVIDENCE_HOLD_S, "after the loop was late (stamp gap, late stamp, "
+                  "plant stall): this long (+ the missed samples) no evidence switches on "
+                  "(hold_evidence; window by gimc study stall)", lo=0.0, hi=2.0, unit="s", read_only=True),
         ParamSpec("switch_init", "bumpless", "what a switch-on does to the states: 'bumpless' (zero "
                   "Q's, observer re-seeded at the measurement: f = q = 0, the command continuous), "
                   "'k_reset' (zero K0's, the observer's and Q's: K from zero state), 'q_reset' (zero "
