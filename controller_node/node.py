@@ -7,8 +7,14 @@ unpacks the serialised Range, steps, publishes the command first and the monitor
 (``residual``, ``residual_f``, ``switch_state``) after it, all as serialised CDR from
 preallocated buffers. The same thread is the measurement watchdog: no measurement for
 ``stale_after_s`` = stale (reported at once), for ``lost_peer_timeout_s`` = lost peer (coil off,
-``SAFE``). The executor thread serves parameters, ``~/reset`` and /diagnostics; rare transitions
-(switches, stale, lost peer) reach the log and /diagnostics through an :class:`Outbox`.
+``SAFE``). The executor thread serves parameters, ``~/reset``, the lifecycle services and
+/diagnostics; rare transitions (switches, stale, lost peer) reach the log and /diagnostics
+through an :class:`Outbox`.
+
+A managed (lifecycle) node, like ros2_control's controllers: *configure* builds and checks the
+design (K0, K, Q, H, J_th), *activate* starts commanding from fresh states, *deactivate* drives the
+coil to its safe state (off) and stops commanding, *cleanup* drops the design. With ``autostart``
+(default) it configures and activates itself, so ``ros2 run`` works as a plain node would.
 """
 from __future__ import annotations
 
@@ -18,18 +24,19 @@ import time
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.lifecycle import State, TransitionCallbackReturn
 from sensor_msgs.msg import JointState, Range
 from std_msgs.msg import Bool, Float64, String
 from std_srvs.srv import Trigger
 
 from gimc_ros.control.design import GimcDesign, load_threshold
-from gimc_ros.control.plant import TS_S
+from gimc_ros.control.plant import NOMINAL, TS_S
 from gimc_ros.control.stepper import GimcStepper
 from gimc_ros.ros.cdr import BoolPacker, Float64Packer, JointStatePacker, unpack_range
 from gimc_ros.ros.diagnostics import Ring, diagnostic_array, rate_hz
 from gimc_ros.ros.hotpath import HotReader, HotWriter
 from gimc_ros.ros.outbox import Outbox
-from gimc_ros.ros.params import ValidatedNode
+from gimc_ros.ros.params import ValidatedLifecycleNode
 from gimc_ros.ros.process import RunProbe, init_rclpy, node_log, parse_node_args, raise_dds_threads, serve
 from gimc_ros.ros.qos import DIAG_QOS, EVENTS_QOS, LOOP_READER_QOS, SENSOR_QOS, STATE_QOS
 from gimc_ros.ros.specs import controller_specs
@@ -42,7 +49,7 @@ NS = 1_000_000_000
 PROBE_CAPACITY = 600_000  #: --stats-out: 10 min at 1 kHz, preallocated
 
 
-class ControllerNode(ValidatedNode):
+class ControllerNode(ValidatedLifecycleNode):
     def __init__(self, design: GimcDesign | None = None, probe: bool = False, **kw):
         super().__init__("controller", **kw)
         self._declare_specs(controller_specs(load_threshold()))
@@ -51,9 +58,10 @@ class ControllerNode(ValidatedNode):
             raise ValueError(f"stale_after_s = {v['stale_after_s']!r} must be below "
                              f"lost_peer_timeout_s = {v['lost_peer_timeout_s']!r}")
         self.v = v
-        self.design = design or GimcDesign.build()
-        self.stepper = GimcStepper(self.design, v["threshold"], mode=v["mode"], rule=v["rule"],
-                                   ramp_s=v["ramp_s"], switch_init=v["switch_init"])
+        self._design_given = design
+        self.design = None
+        self.stepper = None  # built by configure
+        self._commanding = False  # active: the loop steps and publishes
         self.reference_m = v["reference_m"]
         self.stale_ns = int(v["stale_after_s"] * 1e9)
         self.lost_timeout_ns = int(v["lost_peer_timeout_s"] * 1e9)
@@ -77,13 +85,62 @@ class ControllerNode(ValidatedNode):
         self.add_post_set_parameters_callback(self._post_set)
         self.create_timer(v["diagnostics_period_s"], self._publish_diagnostics)
         self.create_timer(0.02, self._drain_outbox)
-        self._publish_active("K0")
         self._thread = threading.Thread(target=self._loop, name="controller_loop", daemon=True)
         self._stop = threading.Event()
         self._thread.start()
+
+    # ---------------------------------------------------------------- lifecycle (executor side)
+    def on_configure(self, state: State) -> TransitionCallbackReturn:
+        """Build and check the design and the stepper from the current parameters."""
+        try:
+            self.design = self._design_given or GimcDesign.build()
+            g = lambda n: self.get_parameter(n).value
+            self.stepper = GimcStepper(self.design, g("threshold"), mode=g("mode"), rule=g("rule"),
+                                       ramp_s=g("ramp_s"), switch_init=g("switch_init"))
+        except Exception as e:  # noqa: BLE001 - a bad artefact: refuse the transition, say why
+            self.get_logger().error(f"configure failed: {e!r}")
+            self.design = self.stepper = None
+            return TransitionCallbackReturn.FAILURE
         st = self.stepper
-        self.get_logger().info(f"controller: threshold={st.threshold:.3e} m, mode={st.mode}, rule={st.switch.rule}, "
+        self.get_logger().info(f"configured: threshold={st.threshold:.3e} m, mode={st.mode}, rule={st.switch.rule}, "
                                f"ramp_s={st.ramp_s}, switch_init={st.switch_init}")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: State) -> TransitionCallbackReturn:
+        """Start commanding, from zero states and a re-armed switch."""
+        self.stepper.reset()
+        self._switch_on = False
+        self._last_stamp = 0
+        self.stale = self.lost = False
+        self._last_rx_mono = 0
+        self._active = None
+        self._publish_active("K0")
+        self._commanding = True
+        self.get_logger().info("activated: commanding the coil")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_deactivate(self, state: State) -> TransitionCallbackReturn:
+        """Stop commanding; the coil goes to its safe state (off)."""
+        self._commanding = False
+        self._coil_off()
+        self.get_logger().info("deactivated: coil off (safe state), not commanding")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_cleanup(self, state: State) -> TransitionCallbackReturn:
+        self.design = self.stepper = None
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: State) -> TransitionCallbackReturn:
+        if self._commanding:
+            self._commanding = False
+            self._coil_off()
+        return TransitionCallbackReturn.SUCCESS
+
+    def _coil_off(self) -> None:
+        s, ns = divmod(time.time_ns(), NS)  # answers no sample
+        self.pub_cmd.publish(self._cmd_buf.pack(s, ns, float(NOMINAL.current_min_A)))
+        self._active = None
+        self._publish_active("SAFE")
 
     def _init_state(self) -> None:
         self.received = 0  # measurements received = answered (the four topics, one message each)
@@ -110,6 +167,8 @@ class ControllerNode(ValidatedNode):
     # ---------------------------------------------------------------- executor side
     def _post_set(self, params) -> None:
         st = self.stepper
+        if st is None:  # unconfigured: configure reads the parameters
+            return
         for p in params:
             n, v = p.name, p.value
             if n == "threshold":
@@ -178,10 +237,14 @@ class ControllerNode(ValidatedNode):
         while not self._stop.is_set():
             wait(half_stale)
             b = take()
+            if not self._commanding:  # unconfigured or inactive: measurements are dropped
+                while b is not None:
+                    b = take()
+                continue
             if b is None:
                 self._watchdog(time.monotonic_ns())
                 continue
-            while b is not None:
+            while b is not None and self._commanding:
                 self._on_gap(b)
                 b = take()
 
@@ -200,7 +263,7 @@ class ControllerNode(ValidatedNode):
             self.lost = True
             self.lost_events += 1
             s, ns = divmod(time.time_ns(), NS)  # answers no sample
-            self.pub_cmd.publish(self._cmd_buf.pack(s, ns, float(self.design.params.current_min_A)))
+            self.pub_cmd.publish(self._cmd_buf.pack(s, ns, float(NOMINAL.current_min_A)))
             self._sync_active()
             self.outbox.post("error", f"no measurement for {quiet * 1e-6:.1f} ms: lost peer, coil off", {"kind": "lost"})
 
@@ -294,7 +357,11 @@ class ControllerNode(ValidatedNode):
         stp = percentiles_us(self._step.since_last())
         cb = percentiles_us(self._cb.since_last())
         st = self.stepper
+        if st is None:
+            return {"rate_hz": 0.0, "received": n, "published": n, "lifecycle": "unconfigured",
+                    "active_controller": self._active}
         return {
+            "lifecycle": "active" if self._commanding else "inactive",
             "rate_hz": rate_hz(n - n_prev, now - t_prev), "received": n, "published": n,
             "missed_samples": self.missed, "out_of_order": self.out_of_order,
             "bad_measurements": st.bad_measurements, "saturated": st.saturated,
@@ -312,7 +379,7 @@ class ControllerNode(ValidatedNode):
     def probes(self) -> dict:
         """The whole run's probes, for ``--stats-out`` (gimc bench)."""
         out = {"answered": self.received, "missed_samples": self.missed, "published": self.received,
-               "safe_commands": self.lost_events, "bad_measurements": self.stepper.bad_measurements,
+               "safe_commands": self.lost_events, "bad_measurements": self.stepper.bad_measurements if self.stepper else 0,
                "stamp_base_ns": self._stamp_base}
         for name, key in (("stamp", "stamp_rel_ns"), ("rx", "rx_latency_ns"), ("unpack", "unpack_ns"), ("step", "step_ns"),
                           ("pub", "command_publish_ns"), ("mon", "monitor_publish_ns")):
@@ -323,6 +390,10 @@ class ControllerNode(ValidatedNode):
         """The periodic status; ``event``: an extra one at a transition (stale, back, lost,
         switch), which leaves the bad-measurement WARN to the next periodic status."""
         d = self.stats()
+        if self.stepper is None or not self._commanding:
+            self.pub_diag.publish(diagnostic_array(self, "control loop", "gimc_ros/controller", "WARN",
+                                                   "not active (lifecycle): not commanding", d))
+            return
         if self.lost:
             level, msg = "ERROR", "lost peer: no measurements, coil off (safe state)"
         elif self.stale:
@@ -351,4 +422,7 @@ def main(argv=None) -> int:
         print(f"controller_node: {e}", flush=True)
         rclpy.shutdown()
         return 2
+    if node.get_parameter("autostart").value:
+        node.trigger_configure()
+        node.trigger_activate()
     return serve(node, ours, stop, 0, probes=node.probes, on_stop=node.stop)

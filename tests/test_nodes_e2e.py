@@ -405,3 +405,41 @@ def test_cli_demo_lockstep_switches_and_writes_outputs(ros_domain, tmp_path):
     assert m["switch_times_s"] and m["switch_times_s"][0] >= m["fault_time_s"]
     assert (out / "demo.png").stat().st_size > 10_000
     assert m["node_exit_codes"] == [0, 0]
+
+
+def test_controller_lifecycle_through_the_standard_services(nodes, probe):
+    """autostart:=false: unconfigured and silent; configure -> inactive (still silent); activate
+    -> commands flow and the plant's ball is held; deactivate -> a coil-off command, 'SAFE', no
+    more commands; a transition that is not allowed from a state is refused."""
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState, GetState
+
+    def state():
+        return probe.s.call(GetState, "/controller/get_state", GetState.Request(), 20).current_state.label
+
+    def change(tid):
+        return probe.s.call(ChangeState, "/controller/change_state",
+                            ChangeState.Request(transition=Transition(id=tid)), 20).success
+
+    cmds = []
+    probe.s.subscribe("coil_current", lambda m: cmds.append((time.monotonic(), m.effort[0])))
+    nodes.start("controller", "-p", "autostart:=false")
+    nodes.start("plant", "-p", "timing:=realtime", "-p", "true_state_every:=5")
+    assert state() == "unconfigured"
+    assert not change(Transition.TRANSITION_ACTIVATE)  # not from unconfigured
+    assert change(Transition.TRANSITION_CONFIGURE) and state() == "inactive"
+    probe.wait_sim(0.5, timeout=60, procs=nodes)
+    time.sleep(0.3)
+    assert not cmds, f"{len(cmds)} commands while not active"
+    assert change(Transition.TRANSITION_ACTIVATE) and state() == "active"
+    assert probe.s.wait_for(lambda: len(cmds) > 500, 20.0), f"only {len(cmds)} commands when active"
+    n_active = len(cmds)
+    assert change(Transition.TRANSITION_DEACTIVATE) and state() == "inactive"
+    t_off = time.monotonic()
+    time.sleep(0.5)
+    after = [c for t, c in cmds if t > t_off + 0.05]
+    assert after == [] or set(after) == {0.0}, after[:5]  # at most the coil-off command itself
+    assert any(c == 0.0 for _, c in cmds[n_active - 5:]), "no coil-off command at deactivate"
+    assert probe.s.wait_for(lambda: probe.active and probe.active[-1][1] == "SAFE", 10.0), probe.active
+    assert change(Transition.TRANSITION_CLEANUP) and state() == "unconfigured"
+    nodes.alive()

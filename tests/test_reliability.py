@@ -171,8 +171,10 @@ def test_overload_on_both_cores_nothing_crashes_misses_counted_loop_recovers(nod
     import subprocess
     import sys
 
-    nodes.start("plant", *REALTIME)
-    nodes.start("controller")
+    # normal scheduling on purpose: at their default SCHED_FIFO the loops no longer feel a load
+    # at normal priority, and what is under test is that an overload is survived and counted
+    nodes.start("plant", *REALTIME, "-p", "rt_priority:=0")
+    nodes.start("controller", "-p", "rt_priority:=0")
     probe.wait_sim(1.0, timeout=60, procs=nodes)
     time.sleep(2.5)
     t0 = time.time()

@@ -11,6 +11,7 @@ import math
 from dataclasses import dataclass, field
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.lifecycle import LifecycleNode
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
@@ -94,8 +95,8 @@ class ParamSpec:
         return None
 
 
-class ValidatedNode(Node):
-    """A Node whose parameters come from :class:`ParamSpec` lists.
+class ValidatedMixin:
+    """Parameters from :class:`ParamSpec` lists, for a Node or a LifecycleNode.
 
     Validation is one function (:meth:`_refusal`) used twice: in the on-set-parameters callback
     (the authoritative check), and first thing in ``set_parameters_atomically`` -- the method
@@ -146,3 +147,26 @@ class ValidatedNode(Node):
         if reason:
             return SetParametersResult(successful=False, reason=reason)
         return SetParametersResult(successful=True)
+
+
+class ValidatedNode(ValidatedMixin, Node):
+    """A plain Node with validated parameters (the plant)."""
+
+
+class ValidatedLifecycleNode(ValidatedMixin, LifecycleNode):
+    """A managed (lifecycle) node with validated parameters (the controller).
+
+    A transition that does not start from the current state (``activate`` when unconfigured) is
+    refused with a WARN naming both; rclpy 7.1.6 raises out of the ChangeState service instead,
+    which leaves the client without an answer and stops the node's executor."""
+
+    def _LifecycleNodeMixin__change_state(self, transition_id: int):
+        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+        from rclpy.lifecycle import TransitionCallbackReturn
+
+        try:
+            return LifecycleNode._LifecycleNodeMixin__change_state(self, transition_id)
+        except _rclpy.RCLError:
+            self.get_logger().warning(f"lifecycle transition {transition_id} refused: not allowed from state "
+                                      f"{self._state_machine.current_state[1]!r}")
+            return TransitionCallbackReturn.FAILURE
