@@ -30,5 +30,7 @@
     stale_after_s: 0.01
     # a finite float in [0.002, 1] s: no measurement for this long = lost peer: coil off (the safe state), ERROR on /diagnostics, states re-initialised when measurements return
     lost_peer_timeout_s: 0.25
+    # a bool: configure and activate at start-up (a managed node: with false it waits for `ros2 lifecycle set /controller configure` and `activate`)
+    autostart: true
     # a finite float in [0.1, 60] s: period of /diagnostics
     diagnostics_period_s: 1.0
