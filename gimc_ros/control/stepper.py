@@ -143,7 +143,7 @@ class GimcStepper:
         self.result.switch_on = False
 
     def hold_evidence(self, n_samples: int) -> None:
-        """Once per late event: the loop itself was late (``n_samples`` missed or late samples, a
+        """Once per sample at most, when the loop itself was late (``n_samples`` missed or late samples, a
         stall event). For the next ``evidence_hold_s`` plus ``n_samples`` samples neither
         statistic can switch q on, the energy is frozen and a switch-back waits (the states,
         the observer, H and Q keep running). Extends a running hold; n_samples <= 0: nothing.
