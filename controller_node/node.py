@@ -18,38 +18,42 @@ coil to its safe state (off) and stops commanding, *cleanup* drops the design. W
 """
 from __future__ import annotations
 
+import json
 import sys
 import threading
 import time
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.lifecycle import State, TransitionCallbackReturn
 from sensor_msgs.msg import JointState, Range
 from std_msgs.msg import Bool, Float64, String
 from std_srvs.srv import Trigger
 
 from gimc_ros.control.design import GimcDesign, load_threshold
 from gimc_ros.control.plant import NOMINAL, TS_S
-from gimc_ros.control.stepper import GimcStepper
 from gimc_ros.ros.cdr import BoolPacker, Float64Packer, JointStatePacker, unpack_range
-from gimc_ros.ros.diagnostics import Ring, diagnostic_array, rate_hz
+from gimc_ros.ros.diagnostics import Ring
 from gimc_ros.ros.hotpath import HotReader, HotWriter
 from gimc_ros.ros.outbox import Outbox
 from gimc_ros.ros.params import ValidatedLifecycleNode
 from gimc_ros.ros.process import RunProbe, init_rclpy, node_log, parse_node_args, raise_dds_threads, serve
 from gimc_ros.ros.qos import DIAG_QOS, EVENTS_QOS, LOOP_READER_QOS, SENSOR_QOS, STATE_QOS
 from gimc_ros.ros.specs import controller_specs
-from gimc_ros.sim.realtime import percentiles_us, tune_thread_for_latency
+from gimc_ros.sim.realtime import tune_thread_for_latency
+
+from .lifecycle import ControllerLifecycle
+from .status import ControllerStatus
 
 TS_NS = int(round(TS_S * 1e9))
 RING = 4096
 MISSED_GAP_NS = TS_NS * 3 // 2  #: a stamp gap this long means samples were missed
+#: a measurement older than this when taken (two periods) means the loop itself was late
+LATE_STAMP_NS = 2 * TS_NS
 NS = 1_000_000_000
 PROBE_CAPACITY = 600_000  #: --stats-out: 10 min at 1 kHz, preallocated
 
 
-class ControllerNode(ValidatedLifecycleNode):
+class ControllerNode(ControllerLifecycle, ControllerStatus, ValidatedLifecycleNode):
     def __init__(self, design: GimcDesign | None = None, probe: bool = False, **kw):
         super().__init__("controller", **kw)
         self._declare_specs(controller_specs(load_threshold()))
@@ -89,59 +93,6 @@ class ControllerNode(ValidatedLifecycleNode):
         self._stop = threading.Event()
         self._thread.start()
 
-    # ---------------------------------------------------------------- lifecycle (executor side)
-    def on_configure(self, state: State) -> TransitionCallbackReturn:
-        """Build and check the design and the stepper from the current parameters."""
-        try:
-            self.design = self._design_given or GimcDesign.build()
-            g = lambda n: self.get_parameter(n).value
-            self.stepper = GimcStepper(self.design, g("threshold"), mode=g("mode"), rule=g("rule"),
-                                       ramp_s=g("ramp_s"), switch_init=g("switch_init"))
-        except Exception as e:  # noqa: BLE001 - a bad artefact: refuse the transition, say why
-            self.get_logger().error(f"configure failed: {e!r}")
-            self.design = self.stepper = None
-            return TransitionCallbackReturn.FAILURE
-        st = self.stepper
-        self.get_logger().info(f"configured: threshold={st.threshold:.3e} m, mode={st.mode}, rule={st.switch.rule}, "
-                               f"ramp_s={st.ramp_s}, switch_init={st.switch_init}")
-        return TransitionCallbackReturn.SUCCESS
-
-    def on_activate(self, state: State) -> TransitionCallbackReturn:
-        """Start commanding, from zero states and a re-armed switch."""
-        self.stepper.reset()
-        self._switch_on = False
-        self._last_stamp = 0
-        self.stale = self.lost = False
-        self._last_rx_mono = 0
-        self._active = None
-        self._publish_active("K0")
-        self._commanding = True
-        self.get_logger().info("activated: commanding the coil")
-        return TransitionCallbackReturn.SUCCESS
-
-    def on_deactivate(self, state: State) -> TransitionCallbackReturn:
-        """Stop commanding; the coil goes to its safe state (off)."""
-        self._commanding = False
-        self._coil_off()
-        self.get_logger().info("deactivated: coil off (safe state), not commanding")
-        return TransitionCallbackReturn.SUCCESS
-
-    def on_cleanup(self, state: State) -> TransitionCallbackReturn:
-        self.design = self.stepper = None
-        return TransitionCallbackReturn.SUCCESS
-
-    def on_shutdown(self, state: State) -> TransitionCallbackReturn:
-        if self._commanding:
-            self._commanding = False
-            self._coil_off()
-        return TransitionCallbackReturn.SUCCESS
-
-    def _coil_off(self) -> None:
-        s, ns = divmod(time.time_ns(), NS)  # answers no sample
-        self.pub_cmd.publish(self._cmd_buf.pack(s, ns, float(NOMINAL.current_min_A)))
-        self._active = None
-        self._publish_active("SAFE")
-
     def _init_state(self) -> None:
         self.received = 0  # measurements received = answered (the four topics, one message each)
         self.missed = 0
@@ -163,6 +114,8 @@ class ControllerNode(ValidatedLifecycleNode):
         self.lost_events = 0
         self._last_rx_mono = 0
         self.plant_lockstep = False
+        self._plant_stall_n = 0  # set by the executor on a plant 'stall' event, taken by the loop
+        self.late_samples = 0  # measurements that started an evidence hold
 
     # ---------------------------------------------------------------- executor side
     def _post_set(self, params) -> None:
@@ -179,6 +132,8 @@ class ControllerNode(ValidatedLifecycleNode):
                 self.reference_m = v
             elif n == "rule":
                 st.set_rule(v)
+            elif n == "detector":
+                st.set_detector(v)
             elif n == "switch_init":
                 st.switch_init = v
             elif n == "ramp_s":
@@ -198,6 +153,11 @@ class ControllerNode(ValidatedLifecycleNode):
         # measurements is the machine's, not the wall clock's, so silence is not a lost peer
         if '"start"' in msg.data:
             self.plant_lockstep = '"lockstep"' in msg.data
+        elif '"stall"' in msg.data:  # the plant's own process stalled: the next samples are suspect
+            try:
+                self._plant_stall_n = max(1, int(round(json.loads(msg.data)["skipped_s"] / TS_S)))
+            except (ValueError, KeyError, TypeError):
+                self._plant_stall_n = 1
 
     def _publish_active(self, name: str) -> None:
         if name != self._active:
@@ -281,6 +241,9 @@ class ControllerNode(ValidatedLifecycleNode):
             self.outbox.post("info", "reset: controller states zeroed, switch re-armed", {"kind": "reset"})
         sec, nsec, gap = unpack_range(b)
         sns = sec * NS + nsec
+        late = self._lateness(sns, t_rx)
+        if late:
+            self.stepper.hold_evidence(late)  # a late loop is not evidence of a plant fault
         pu = time.perf_counter_ns()
         res = self.stepper.step(gap, self.reference_m)
         p1 = time.perf_counter_ns()
@@ -295,17 +258,32 @@ class ControllerNode(ValidatedLifecycleNode):
         self._sync_active()
         self._count(sns, t_rx, p0, pu, p1, p2, p3)
 
-    def _count(self, sns: int, t_rx: int, p0: int, pu: int, p1: int, p2: int, p3: int) -> None:
-        """Once per sample: stamp-gap accounting and the statistics rings."""
+    def _lateness(self, sns: int, t_rx: int) -> int:
+        """Once per sample: how many samples the loop itself was late by (0: on time): missed
+        samples (a stamp gap), a stamp older than LATE_STAMP_NS (the measurement waited), a stall
+        the plant announced. Counts missed and out-of-order samples on the way."""
+        late = 0
         last = self._last_stamp
         if last:
             d = sns - last
             if d > MISSED_GAP_NS:
-                self.missed += (d + TS_NS // 2) // TS_NS - 1
+                late = (d + TS_NS // 2) // TS_NS - 1
+                self.missed += late
             elif d <= 0:
                 self.out_of_order += 1
         if sns > last:
             self._last_stamp = sns
+        if not self.plant_lockstep and t_rx - sns > LATE_STAMP_NS:  # lockstep stamps are not wall time
+            late += (t_rx - sns) // TS_NS
+        if self._plant_stall_n:
+            late += self._plant_stall_n
+            self._plant_stall_n = 0
+        if late:
+            self.late_samples += 1
+        return late
+
+    def _count(self, sns: int, t_rx: int, p0: int, pu: int, p1: int, p2: int, p3: int) -> None:
+        """Once per sample: the statistics rings and probes."""
         self._lat.put(t_rx - sns)
         self._step.put(p1 - pu)
         self._cb.put(p2 - p0)
@@ -327,9 +305,11 @@ class ControllerNode(ValidatedLifecycleNode):
         self._switch_on = res.switch_on
         self.switches += 1
         self.last_switch_stamp_ns = sns
+        st = self.stepper
         what = "switch on: q = Q f applied (K)" if res.switch_on else "switch off: back to K0"
-        self.outbox.post("info", f"{what} at t = {self.stepper.k * self.stepper.dt:.3f} s, |r| = {res.abs_r:.3e} m, "
-                         f"J_th = {self.stepper.threshold:.3e} m", {"kind": "switch"})
+        self.outbox.post("info", f"{what} at t = {st.k * st.dt:.3f} s, cause {st.last_cause}: |r| = "
+                         f"{st.last_cause_abs_r:.3e} m (J_th {st.threshold:.3e}), energy = {st.last_cause_energy:.3e} "
+                         f"m^2 (E_th {st.energy_threshold:.3e})", {"kind": "switch"})
 
     def _back(self, now: int) -> None:
         """Measurements again after a stale period (a lost peer re-initialises the states)."""
@@ -346,71 +326,6 @@ class ControllerNode(ValidatedLifecycleNode):
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(timeout=2.0)
-
-    # ---------------------------------------------------------------- diagnostics
-    def stats(self) -> dict:
-        """Snapshot for /diagnostics (executor thread; copies, never blocks the loop)."""
-        now, n = time.monotonic_ns(), self.received
-        t_prev, n_prev = self._last_diag
-        self._last_diag = (now, n)
-        lat = percentiles_us(self._lat.since_last())
-        stp = percentiles_us(self._step.since_last())
-        cb = percentiles_us(self._cb.since_last())
-        st = self.stepper
-        if st is None:
-            return {"rate_hz": 0.0, "received": n, "published": n, "lifecycle": "unconfigured",
-                    "active_controller": self._active}
-        return {
-            "lifecycle": "active" if self._commanding else "inactive",
-            "rate_hz": rate_hz(n - n_prev, now - t_prev), "received": n, "published": n,
-            "missed_samples": self.missed, "out_of_order": self.out_of_order,
-            "bad_measurements": st.bad_measurements, "saturated": st.saturated,
-            "latency_p50_us": lat["p50"], "latency_p99_us": lat["p99"], "latency_max_us": lat["max"],
-            "step_p50_us": stp["p50"], "step_p99_us": stp["p99"], "step_max_us": stp["max"],
-            "to_publish_p50_us": cb["p50"], "to_publish_p99_us": cb["p99"],
-            "switch_on": self._switch_on, "switches": self.switches,
-            "last_switch_stamp_ns": self.last_switch_stamp_ns, "q_gain": st.q_gain,
-            "active_controller": self._active, "mode": st.mode, "rule": st.switch.rule,
-            "threshold": st.threshold, "reference_m": self.reference_m,
-            "stale": self.stale, "stale_events": self.stale_events,
-            "lost_peer": self.lost, "lost_peer_events": self.lost_events,
-        }
-
-    def probes(self) -> dict:
-        """The whole run's probes, for ``--stats-out`` (gimc bench)."""
-        out = {"answered": self.received, "missed_samples": self.missed, "published": self.received,
-               "safe_commands": self.lost_events, "bad_measurements": self.stepper.bad_measurements if self.stepper else 0,
-               "stamp_base_ns": self._stamp_base}
-        for name, key in (("stamp", "stamp_rel_ns"), ("rx", "rx_latency_ns"), ("unpack", "unpack_ns"), ("step", "step_ns"),
-                          ("pub", "command_publish_ns"), ("mon", "monitor_publish_ns")):
-            out[key] = self.probe[name].tolist() if name in self.probe else []
-        return out
-
-    def _publish_diagnostics(self, event: bool = False) -> None:
-        """The periodic status; ``event``: an extra one at a transition (stale, back, lost,
-        switch), which leaves the bad-measurement WARN to the next periodic status."""
-        d = self.stats()
-        if self.stepper is None or not self._commanding:
-            self.pub_diag.publish(diagnostic_array(self, "control loop", "gimc_ros/controller", "WARN",
-                                                   "not active (lifecycle): not commanding", d))
-            return
-        if self.lost:
-            level, msg = "ERROR", "lost peer: no measurements, coil off (safe state)"
-        elif self.stale:
-            level, msg = "ERROR", (f"measurements stale: none for > {self.stale_ns * 1e-6:.0f} ms, coil off at "
-                                   f"{self.lost_timeout_ns * 1e-6:.0f} ms")
-        elif d["received"] == 0:
-            level, msg = "WARN", "no measurement received yet"
-        elif d["bad_measurements"] > self._bad_seen:
-            level, msg = "WARN", "bad measurements (NaN/inf/out of range) held"
-        elif d["rate_hz"] == 0.0 and not event:
-            level, msg = "STALE", "no measurement in the last period"
-        else:
-            level, msg = "OK", f"{d['active_controller']} active"
-        if not event:
-            self._bad_seen = d["bad_measurements"]
-        self.pub_diag.publish(diagnostic_array(self, "control loop", "gimc_ros/controller", level, msg, d))
-
 
 def main(argv=None) -> int:
     sys.setswitchinterval(1e-4)  # the executor thread, when it has work, yields the GIL fast

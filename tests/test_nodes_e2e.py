@@ -89,6 +89,9 @@ def test_delay_fault_switches_to_k_and_oscillation_decays(nodes, probe):
     t_f = fault_time(probe, "delay_s")
     assert t_f >= 1.0
     probe.wait_sim(t_f + 4.0, timeout=90, procs=nodes)
+    # active_controller is reliable + transient local: in lockstep the run may be over before
+    # that reader has matched, so its messages are waited for, not expected at once
+    probe.s.wait_for(lambda: any(n != "K0" for _, n in probe.active), 20.0)
     on = [t for t, n in probe.active if n != "K0"]
     assert on, f"the switch never turned on: {probe.active}"
     assert probe.active[-1][1] == "K"

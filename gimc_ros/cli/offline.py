@@ -11,7 +11,7 @@ from ..experiments.tables import fmt, scenario_table
 
 def cmd_design(args) -> int:
     from ..control.design import ARTEFACT, GimcDesign, report, save_artefact, synthesize_all
-    from ..experiments.calibration import calibrate
+    from ..experiments.calibration import calibrate, calibrate_detector
 
     designs = synthesize_all(timeout_s=args.timeout)
     rep = report(designs)
@@ -20,7 +20,8 @@ def cmd_design(args) -> int:
     rep["latency_budget_s"] = cal["latency_budget_s"]
     rep["latency_rows"] = cal["latency_rows"]
     if not args.no_write:
-        save_artefact(designs, cal["threshold"]["threshold"], cal["latency_budget_s"])
+        det = calibrate_detector(GimcDesign.build(designs), cal["latency_budget_s"])
+        save_artefact(designs, cal["threshold"]["threshold"], cal["latency_budget_s"], det)
         rep["artefact"] = str(ARTEFACT)
     if args.json:
         print(json.dumps(rep, indent=2))

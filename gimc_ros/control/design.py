@@ -44,27 +44,12 @@ def synthesize_all(p: MaglevParams = NOMINAL, timeout_s: float = 60.0) -> dict:
     return out
 
 
-#: computes the detector's second thresholds {'energy_threshold', 'step_threshold'} by (7) for
-#: the controllers being saved: fn(designs, latency_budget_s) -> dict. Registered by
-#: ``gimc_ros.experiments.calibration`` (the control layer cannot import the simulator), which
-#: ``gimc design`` imports before it saves.
-_detector_calibrator = None
 
 
-def register_detector_calibrator(fn) -> None:
-    global _detector_calibrator
-    _detector_calibrator = fn
-
-
-def save_artefact(designs: dict, threshold: float, latency_budget_s: float,
-                  path: Path = ARTEFACT, detector: dict | None = None) -> None:
-    """Write K0, K, J_th, the latency budget and the detector's E_th and J_step (``detector``;
-    None: computed by the registered calibrator, see :func:`register_detector_calibrator`)."""
-    if detector is None:
-        if _detector_calibrator is None:
-            raise RuntimeError("no detector thresholds given and no calibrator registered "
-                               "(import gimc_ros.experiments.calibration)")
-        detector = _detector_calibrator(designs, latency_budget_s)
+def save_artefact(designs: dict, threshold: float, latency_budget_s: float, detector: dict,
+                  path: Path = ARTEFACT) -> None:
+    """Write K0, K, J_th, the latency budget and the detector's E_th and J_step (``detector``:
+    :func:`gimc_ros.experiments.calibration.calibrate_detector`, which ``gimc design`` runs)."""
     arrays = {"version": np.array(ARTEFACT_VERSION), "Ts_s": np.array(TS_S),
               "threshold": np.array(threshold), "latency_budget_s": np.array(latency_budget_s),
               "energy_threshold": np.array(float(detector["energy_threshold"])),

@@ -12,7 +12,7 @@ detector's set-point gate handles it: :func:`calibrate_detector` gives, by (7) o
 runs of :data:`DETECTOR_PROFILES` (sensor noise, at rest and +-1 mm moves both ways and back,
 seeds ``SEEDS``, latencies 0 and the budget), E_th = ``MARGIN`` x the largest energy statistic and
 J_step = ``MARGIN`` x the largest |r| inside the set-point gates; ``gimc design`` stores both in
-the artefact (registered with :func:`gimc_ros.control.design.register_detector_calibrator`).
+the artefact (``gimc design`` passes them to :func:`gimc_ros.control.design.save_artefact`).
 
 Scale: f is a prediction error of the gap in metres (M~ has unit feed-through), and r is its
 2 Hz low-pass, so J_th is a few tens of micrometres. The paper's 4.5e-5 is of the same order,
@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..control.design import GimcDesign, register_detector_calibrator
+from ..control.design import GimcDesign
 from ..control.detector import ENERGY_TAU_S, GATE_S
 from ..sim.closedloop import Scenario, metrics, simulate
 from .scenarios import SCENARIOS
@@ -86,8 +86,6 @@ def calibrate_detector(design: GimcDesign, budget_s: float, margin: float = MARG
             **pk, "margin": margin, "latencies_s": [0.0, budget_s], "seeds": list(seeds),
             "energy_tau_s": ENERGY_TAU_S, "gate_s": GATE_S, "profiles": [p[0] for p in DETECTOR_PROFILES]}
 
-
-register_detector_calibrator(lambda designs, budget_s: calibrate_detector(GimcDesign.build(designs), budget_s))
 
 
 def calibrate_threshold(design: GimcDesign, budget_s: float, margin: float = MARGIN) -> dict:
