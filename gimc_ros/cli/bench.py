@@ -6,6 +6,7 @@ from pathlib import Path
 
 from ..bench.loop import DEFAULT_FLOOR
 from ..experiments.tables import fmt
+from .args import DOMAIN, bounded
 
 
 def cmd_bench(args) -> int:
@@ -66,12 +67,12 @@ def print_report(res: dict) -> None:
 def add_subcommands(sub) -> None:
     """Register ``bench`` on an argparse ``sub`` (subparsers) object."""
     p = sub.add_parser("bench", help="benchmark the real 1 kHz loop against a plain-rclpy baseline")
-    p.add_argument("--duration", type=float, default=60.0, help="seconds per run (default 60)")
-    p.add_argument("--rate", type=float, default=1000.0, help="sample rate in Hz (default 1000)")
+    p.add_argument("--duration", type=bounded(float, 1, 3600, unit="s"), default=60.0, help="seconds per run (default 60)")
+    p.add_argument("--rate", type=bounded(float, 100, 20000, unit="Hz"), default=1000.0, help="sample rate in Hz (default 1000)")
     p.add_argument("--hog", action="store_true", help="run a CPU hog (busy loop) meanwhile")
     p.add_argument("--sweep", action="store_true", help="rate sweep of our loop instead")
     p.add_argument("--rates", default="1000,2000,5000,10000", help="rates of the sweep (Hz)")
-    p.add_argument("--domain", type=int, default=77, help="first ROS_DOMAIN_ID to use")
+    p.add_argument("--domain", type=DOMAIN, default=77, help="first ROS_DOMAIN_ID to use")
     p.add_argument("--out", default="out/bench")
     p.add_argument("--floor", default=str(DEFAULT_FLOOR), help="the C floor's run.sh (skipped if missing)")
     p.add_argument("--no-baseline", action="store_true", help="skip the plain-rclpy baseline")

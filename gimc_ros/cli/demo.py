@@ -48,6 +48,9 @@ def run_demo(args) -> int:
     if metrics:
         metrics["node_exit_codes"] = codes
         _write_outputs(metrics, live, out)
+        if not metrics.get("levitated"):
+            print("gimc demo: the ball did not stay levitated (see metrics.json)", file=sys.stderr)
+            rc = rc or 1
     return 130 if interrupted else rc
 
 

@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 
 from ..experiments.tables import fmt, scenario_table
+from .args import bounded
 
 
 def cmd_design(args) -> int:
@@ -144,20 +145,22 @@ def add_subcommands(sub) -> None:
     p = sub.add_parser("design", help="synthesise K0 and K, calibrate J_th, write the artefact, print the report")
     p.add_argument("--json", action="store_true")
     p.add_argument("--no-write", action="store_true", help="do not overwrite the artefact")
-    p.add_argument("--timeout", type=float, default=60.0, help="time limit of each slycot call (s)")
+    p.add_argument("--timeout", type=bounded(float, 0, 3600, lo_open=True, unit="s"), default=60.0,
+                    help="time limit of each slycot call (s)")
     p.set_defaults(func=cmd_design)
     p = sub.add_parser("sim", help="run the paper's experiments offline on the nonlinear simulator")
     p.add_argument("--scenario", default="all")
     p.add_argument("--list", action="store_true")
     p.add_argument("--out", default="out/sim")
-    p.add_argument("--latency", type=float, default=0.0, help="loop latency of the timing model (s)")
-    p.add_argument("--threshold", type=float, default=None, help="J_th (default: the calibrated one)")
+    p.add_argument("--latency", type=bounded(float, 0, 0.01, unit="s"), default=0.0, help="loop latency of the timing model (s)")
+    p.add_argument("--threshold", type=bounded(float, 0, 0.01, lo_open=True, unit="m"), default=None,
+                    help="J_th (default: the calibrated one)")
     p.set_defaults(func=cmd_sim)
     p = sub.add_parser("latency", help="latency-budget study of the timing model")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_latency)
     p = sub.add_parser("bench-step", help="time the GIMC step (p50/p99)")
-    p.add_argument("--steps", type=int, default=100_000)
+    p.add_argument("--steps", type=bounded(int, 1, 10_000_000), default=100_000)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench_step)
     p = sub.add_parser("study", help="studies beyond the paper: tables and plots")

@@ -15,6 +15,7 @@ import threading
 import time
 
 from ..ros.topics import TOPICS, lookup
+from .args import DOMAIN, bounded
 
 
 def _cmd_param(args) -> int:
@@ -211,16 +212,17 @@ def _cmd_docs(args) -> int:
 def add_subcommands(subparsers) -> None:
     """Register demo, param, echo, record, monitor and docs on an argparse ``subparsers`` object."""
     def common(p):
-        p.add_argument("--domain", type=int, default=None,
+        p.add_argument("--domain", type=DOMAIN, default=None,
                        help="ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID; demo: random 100-230)")
 
     p = subparsers.add_parser("demo", help="start both nodes, 1 mm step, 1.5 ms delay at +0.5 s, "
                               "live |r| vs J_th and switches; plots + metrics.json")
     common(p)
     p.add_argument("--out", default="out/demo", help="output directory")
-    p.add_argument("--duration", type=float, default=3.0, help="seconds (plant time) after the step")
+    p.add_argument("--duration", type=bounded(float, 0.5, 600, unit="s"), default=3.0,
+                   help="seconds (plant time) after the step")
     p.add_argument("--timing", choices=("realtime", "lockstep"), default="realtime")
-    p.add_argument("--rt-priority", type=int, default=50,
+    p.add_argument("--rt-priority", type=bounded(int, 0, 99), default=50,
                    help="SCHED_FIFO priority for both nodes (0: normal scheduling; refused "
                         "without CAP_SYS_NICE, then the nodes run normally and log it)")
     p.set_defaults(func=_cmd_demo)
@@ -231,15 +233,16 @@ def add_subcommands(subparsers) -> None:
     p.add_argument("node", help="e.g. /controller or /plant_sim")
     p.add_argument("name")
     p.add_argument("value", nargs="?")
-    p.add_argument("--timeout", type=float, default=5.0)
+    p.add_argument("--timeout", type=bounded(float, 0, 600, lo_open=True, unit="s"), default=5.0)
     p.set_defaults(func=_cmd_param)
 
     p = subparsers.add_parser("echo", help="print a project topic: " + ", ".join(TOPICS))
     common(p)
     p.add_argument("topic")
-    p.add_argument("--count", type=int, default=0, help="stop after N printed messages")
-    p.add_argument("--every", type=int, default=1, help="print every N-th message")
-    p.add_argument("--timeout", type=float, default=0.0, help="give up after S seconds (0: never)")
+    p.add_argument("--count", type=bounded(int, 0, 10**9), default=0, help="stop after N printed messages")
+    p.add_argument("--every", type=bounded(int, 1, 10**6), default=1, help="print every N-th message")
+    p.add_argument("--timeout", type=bounded(float, 0, 86400, unit="s"), default=0.0,
+                   help="give up after S seconds (0: never)")
     p.set_defaults(func=_cmd_echo)
 
     p = subparsers.add_parser("record", help="record every message of the service's topics to a rosbag2 "
@@ -247,17 +250,19 @@ def add_subcommands(subparsers) -> None:
     common(p)
     p.add_argument("--out", required=True, help="bag directory to create (must not exist)")
     p.add_argument("--topics", default=None, help="comma-separated topics (default: all)")
-    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    p.add_argument("--duration", type=bounded(float, 0, 86400, lo_open=True, unit="s"), default=None, metavar="S",
+                   help="stop after S seconds")
     p.add_argument("--stats-out", default=None, metavar="PATH", help="per-topic counts as JSON at exit")
-    p.add_argument("--depth", type=int, default=None, help="history kept per 1 kHz topic (default 2000)")
+    p.add_argument("--depth", type=bounded(int, 1, 1_000_000), default=None, help="history kept per 1 kHz topic (default 2000)")
     p.add_argument("--namespace", default=None, help="record the rig in this namespace, e.g. /rig2")
     p.set_defaults(func=_cmd_record)
 
     p = subparsers.add_parser("monitor", help="live text view of gap, current, |r| vs J_th, mode")
     common(p)
     p.add_argument("--controller", default="/controller")
-    p.add_argument("--period", type=float, default=0.2)
-    p.add_argument("--duration", type=float, default=0.0, help="stop after S seconds (0: never)")
+    p.add_argument("--period", type=bounded(float, 0.01, 60, unit="s"), default=0.2)
+    p.add_argument("--duration", type=bounded(float, 0, 86400, unit="s"), default=0.0,
+                   help="stop after S seconds (0: never)")
     p.set_defaults(func=_cmd_monitor)
 
     p = subparsers.add_parser("up", help="start both nodes with their params files (what "
