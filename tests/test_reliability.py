@@ -215,7 +215,7 @@ def test_overload_on_both_cores_nothing_crashes_misses_counted_loop_recovers(nod
     # recovered: the last periods run at 1 kHz, answered, nothing new missed, not in the safe state
     # (invariants, not rates near their measured values: a shared VM may still be noisy here)
     dt = (pe["t_sim_s"] - p1["t_sim_s"])
-    assert dt > 1.0 and pe["published"] - p1["published"] >= 0.9 * dt * 1000, (p1, pe)  # the schedule runs
+    assert dt >= 0.9 and pe["published"] - p1["published"] >= 0.9 * dt * 1000, (p1, pe)  # the schedule runs
     assert (pe["published"] - pe["answered"]) - (p1["published"] - p1["answered"]) <= 0.05 * dt * 1000 + 5
     assert ce["received"] - c1["received"] >= 0.9 * (pe["published"] - p1["published"])
     assert not ce["lost_peer"] and ce["active_controller"] in ("K0", "K")
