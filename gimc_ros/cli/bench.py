@@ -64,8 +64,29 @@ def print_report(res: dict) -> None:
         print(f"{lab:32s} {f(o):>22s} {f(base) if base else '':>22s}")
 
 
+def cmd_soak(args) -> int:
+    from ..bench.soak import soak
+
+    res = soak(args.duration, args.domain, args.stalls, not args.no_fault, log_dir=Path(args.out))
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    (Path(args.out) / "soak.json").write_text(json.dumps(res, indent=2))
+    print(json.dumps(res, indent=2))
+    ok = res.get("switches") == 0 and not res.get("contacts") and (args.no_fault or res.get("fault_switch_s") is not None)
+    return 0 if ok else 1
+
+
 def add_subcommands(sub) -> None:
-    """Register ``bench`` on an argparse ``sub`` (subparsers) object."""
+    """Register ``bench`` and ``soak`` on an argparse ``sub`` (subparsers) object."""
+    p = sub.add_parser("soak", help="the nominal plant under ordinary use (steps, CLI processes, optional "
+                       "host stalls): spontaneous switches, stale gaps, then the 1.5 ms fault's switch time")
+    p.add_argument("--duration", type=bounded(float, 10, 86400, unit="s"), default=600.0)
+    p.add_argument("--stalls", type=bounded(int, 0, 10000), default=0, help="SIGSTOP/SIGCONT the controller "
+                   "for 5-20 ms this many times")
+    p.add_argument("--no-fault", action="store_true", help="skip the final 1.5 ms delay fault")
+    p.add_argument("--domain", type=DOMAIN, default=79)
+    p.add_argument("--out", default="out/soak")
+    p.set_defaults(func=cmd_soak)
+
     p = sub.add_parser("bench", help="benchmark the real 1 kHz loop against a plain-rclpy baseline")
     p.add_argument("--duration", type=bounded(float, 1, 3600, unit="s"), default=60.0, help="seconds per run (default 60)")
     p.add_argument("--rate", type=bounded(float, 100, 20000, unit="Hz"), default=1000.0, help="sample rate in Hz (default 1000)")
