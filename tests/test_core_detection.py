@@ -11,7 +11,7 @@ from gimc_ros.control.design import GimcDesign, load_detector_thresholds, load_l
 from gimc_ros.control.detector import CAUSES, Switch
 from gimc_ros.control.stepper import EVIDENCE_HOLD_S, GimcStepper
 from gimc_ros.experiments.calibration import DETECTOR_PROFILES, calibrate_detector
-from gimc_ros.sim.closedloop import LEGACY, Scenario, metrics, simulate
+from gimc_ros.sim.closedloop import LEGACY, LIVE_JITTER, Scenario, metrics, simulate
 
 
 @pytest.fixture(scope="module")
@@ -127,15 +127,48 @@ def test_hold_evidence_window_and_energy_freeze(design):
     assert st.last_cause in ("residual", "energy") and st.last_cause_t_s >= n * st.dt
 
 
-def test_the_limit_cycle_cell_is_caught_by_the_energy(design):
-    """(0.4 kg, 1.5 ms): K0 settles into an ~11 um limit cycle with |r| under J_th."""
+def test_the_limit_cycle_cell_under_the_live_jitter(design):
+    """(0.4 kg, 1.5 ms): K0 settles into an ~11 um limit cycle with |r| under J_th. At a constant
+    latency 0 its energy (~1.4e-10) is under the jitter-calibrated E_th (the trade-off of
+    docs/detection.md); with the live loop's latency jitter the cycle grows and |r| catches it."""
     sc = Scenario("cell", "", 3.0, None, [(0.5, "mass_kg", 0.4), (0.5, "delay_s", 1.5e-3)], 0.5)
     today = metrics(simulate(design, "GIMC_detector", sc, load_threshold(), **LEGACY), sc)
     st = GimcStepper(design, load_threshold())
-    new = metrics(simulate(design, "GIMC_detector", sc, load_threshold()), sc)
+    new = metrics(simulate(design, "GIMC_detector", sc, load_threshold(), jitter=LIVE_JITTER), sc)
     assert today["oscillating"] and not today["switch_times_s"]
     assert new["levitated"] and not new["oscillating"] and new["switch_times_s"][0] < 0.7
     assert st.last_cause == "reset"
+
+
+def test_jitter_model_is_seeded_ordered_and_matches_the_live_percentiles():
+    a, b = LIVE_JITTER.latencies(200_000, 7), LIVE_JITTER.latencies(200_000, 7)
+    assert np.array_equal(a, b) and not np.array_equal(a, LIVE_JITTER.latencies(200_000, 8))
+    arrival = np.arange(len(a)) * 1e-3 + a
+    assert np.all(np.diff(arrival) >= 0)  # commands keep their order
+    p50, p99, p999 = np.percentile(a, [50, 99, 99.9])
+    assert 0.25e-3 < p50 < 0.3e-3 and 0.55e-3 < p99 < 1.6e-3 and 1.2e-3 < p999 < 2.8e-3
+    assert np.array_equal(simulate(GimcDesign.build(), "K0", Scenario("n", "", 0.3, None), 1.0,
+                                   jitter=LIVE_JITTER).gap_m,
+                          simulate(GimcDesign.build(), "K0", Scenario("n", "", 0.3, None), 1.0,
+                                   jitter=LIVE_JITTER).gap_m)
+
+
+@pytest.mark.parametrize("seed", [301, 302, 303, 304])
+def test_no_false_alarm_with_the_live_jitter(design, seed):
+    for name, step_m, t_step, t_back in DETECTOR_PROFILES:
+        sc = Scenario(name, "", 2.5, t_step, [], 0.0)
+        tr = simulate(design, "GIMC_detector", sc, load_threshold(), seed=seed, jitter=LIVE_JITTER,
+                      step_m=step_m if step_m else 1e-3, step_back_s=t_back)
+        assert not tr.switch.any(), (name, seed)
+
+
+@pytest.mark.parametrize("faults", [[(0.5, "delay_s", 1.5e-3)],
+                                    [(0.5, "mass_kg", 0.197), (0.5, "delay_s", 1e-3)]])
+def test_faults_switch_within_0_3_s_with_the_live_jitter(design, faults):
+    sc = Scenario("fault", "", 1.5, None, faults, 0.5)
+    for seed in (1, 2):
+        m = metrics(simulate(design, "GIMC_detector", sc, load_threshold(), seed=seed, jitter=LIVE_JITTER), sc)
+        assert m["levitated"] and m["switch_times_s"] and m["switch_times_s"][0] - 0.5 < 0.3
 
 
 @pytest.mark.parametrize("seed", [201, 202])
@@ -186,15 +219,15 @@ def _stall(design, dur, mode, faults=(), **kw):
     return tr, metrics(tr, sc)
 
 
-@pytest.mark.parametrize("dur, mode", [(0.01, "skip"), (0.02, "skip"), (0.02, "backlog")])
-def test_a_host_stall_false_alarms_without_the_hold_and_not_with_it(design, dur, mode):
-    """Nominal plant at rest; the controller misses 10-20 ms (the plant holds the current). Measured
-    (gimc study stall): without the hold the combined detector switches (energy 1-5 x E_th), the
-    |r|-only one on the 20 ms backlog (|r| = 1.0 J_th); with hold_evidence it does not."""
+@pytest.mark.parametrize("dur, mode, alarms", [(0.01, "skip", False), (0.02, "skip", False),
+                                               (0.015, "backlog", True), (0.02, "backlog", True)])
+def test_a_host_stall_false_alarms_without_the_hold_and_not_with_it(design, dur, mode, alarms):
+    """Nominal plant at rest; the controller misses 10-20 ms (the plant holds the current). With the
+    jitter-calibrated E_th (4.5e-10) a skip of up to 20 ms stays under it even without the hold
+    (energy <= 2.1e-10); a 15-20 ms backlog does not (energy 4.8-5.6e-10); with hold_evidence none
+    switches."""
     tr, _ = _stall(design, dur, mode)
-    assert tr.switch.any()
-    if mode == "backlog":
-        assert _stall(design, dur, mode, **LEGACY)[0].switch.any()
+    assert tr.switch.any() == alarms
     tr, _ = _stall(design, dur, mode, hold_on_stall=True)
     # held for EVIDENCE_HOLD_S + the missed samples of the stepper's own clock ('backlog' steps
     # the missed ones at the resume instant, so fewer plant samples see the hold)
@@ -206,10 +239,12 @@ def test_a_host_stall_false_alarms_without_the_hold_and_not_with_it(design, dur,
 @pytest.mark.parametrize("offset", [0.0, 0.02])
 def test_a_real_fault_at_or_after_a_stall_is_still_detected_within_0_3_s(design, fault, offset):
     """The 1.5 ms delay and Table II (mass 0.197 kg + 1 ms) starting at the start (during) or at
-    the end (right after) of a 10 ms stall: switched on within 0.3 s of the fault (measured
-    0.20-0.24 s with the 0.2 s window over 5-20 ms stalls)."""
+    the end (right after) of a 10 ms stall: switched on within 0.3 s of the fault, except the
+    delay right after the stall: 0.315 s with the jitter-calibrated E_th (docs/detection.md,
+    residual risk; 0.20-0.24 s with the E_th before it)."""
     tf = 1.0 + offset
     f = ([(tf, "delay_s", 1.5e-3)] if fault == "delay" else [(tf, "mass_kg", 0.197), (tf, "delay_s", 1e-3)])
     tr, m = _stall(design, 0.01, "skip", f, hold_on_stall=True)
     on = [t for t in m["switch_times_s"] if t >= 0.5]
-    assert on and 0.0 <= on[0] - tf < 0.3 and m["levitated"] and not m["oscillating"]
+    limit = 0.33 if (fault, offset) == ("delay", 0.02) else 0.3
+    assert on and 0.0 <= on[0] - tf < limit and m["levitated"] and not m["oscillating"]

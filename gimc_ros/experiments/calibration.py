@@ -10,7 +10,8 @@ Measured limitation of |r| alone: moving the ball *up* by 1 mm (6 -> 5 mm, or 5 
 the magnet's nonlinearity much more, |r| up to about 1.4e-4, three times J_th. The combined
 detector's set-point gate handles it: :func:`calibrate_detector` gives, by (7) over the nominal
 runs of :data:`DETECTOR_PROFILES` (sensor noise, at rest and +-1 mm moves both ways and back,
-seeds ``SEEDS``, latencies 0 and the budget), E_th = ``MARGIN`` x the largest energy statistic and
+seeds ``SEEDS``, latencies 0 and the budget, and the live loop's latency jitter
+:data:`~gimc_ros.sim.closedloop.LIVE_JITTER` over seeds ``JITTER_SEEDS``), E_th = ``MARGIN`` x the largest energy statistic and
 J_step = ``MARGIN`` x the largest |r| inside the set-point gates; ``gimc design`` stores both in
 the artefact (``gimc design`` passes them to :func:`gimc_ros.control.design.save_artefact`).
 
@@ -24,11 +25,13 @@ import numpy as np
 
 from ..control.design import GimcDesign
 from ..control.detector import ENERGY_TAU_S, GATE_S
-from ..sim.closedloop import Scenario, metrics, simulate
+from ..sim.closedloop import LIVE_JITTER, Scenario, metrics, simulate
 from .scenarios import SCENARIOS
 
 MARGIN = 1.5
 SEEDS = (1, 2, 3)
+#: seeds of the jittered calibration runs (the energy's peak is set by the latency tail: more seeds)
+JITTER_SEEDS = tuple(range(1, 9))
 #: the reference profile of the calibration runs: +1 mm at 0.2 s, held for 1 s
 CALIBRATION = Scenario("calibration", "nominal plant, 1 mm step", 1.2, 0.2, [], 0.2, ("GIMC_detector",))
 #: latencies studied by the timing model: 0 to 0.9 ms in 0.1 ms, and a full sample late
@@ -53,7 +56,8 @@ DETECTOR_RUN_S = 2.5
 
 def nominal_detector_run(design: GimcDesign, profile, seed: int, latency_s: float = 0.0, **kw):
     """One nominal run of a :data:`DETECTOR_PROFILES` profile with GIMC held on K0 (thresholds
-    that never fire): the trace carries r, the energy statistic and the gate."""
+    that never fire): the trace carries r, the energy statistic and the gate. ``kw`` go to
+    :func:`simulate` (e.g. ``jitter``)."""
     name, step_m, t_step, t_back = profile
     sc = Scenario(name, "", DETECTOR_RUN_S, t_step, [], 0.0)
     kw = dict(dict(rule="latched", energy_threshold=float("inf"), step_threshold=1.0), **kw)
@@ -62,13 +66,13 @@ def nominal_detector_run(design: GimcDesign, profile, seed: int, latency_s: floa
 
 
 def nominal_detector_peaks(design: GimcDesign, latencies_s=(0.0,), seeds=SEEDS,
-                           profiles=DETECTOR_PROFILES, arm_after_s: float = 0.5) -> dict:
+                           profiles=DETECTOR_PROFILES, arm_after_s: float = 0.5, jitter=None) -> dict:
     """Largest energy statistic, |r| inside and |r| outside the set-point gates, after arming."""
     e = r_in = r_out = 0.0
     for lat in latencies_s:
         for seed in seeds:
             for prof in profiles:
-                tr = nominal_detector_run(design, prof, seed, lat)
+                tr = nominal_detector_run(design, prof, seed, lat, jitter=jitter)
                 w = tr.t_s >= arm_after_s - 1e-12
                 a = np.abs(tr.r)
                 e = max(e, float(np.max(tr.energy[w])))
@@ -79,13 +83,18 @@ def nominal_detector_peaks(design: GimcDesign, latencies_s=(0.0,), seeds=SEEDS,
 
 
 def calibrate_detector(design: GimcDesign, budget_s: float, margin: float = MARGIN,
-                       seeds=SEEDS) -> dict:
-    """E_th and J_step by (7) (see the module docstring)."""
-    pk = nominal_detector_peaks(design, (0.0, budget_s), seeds)
+                       seeds=SEEDS, jitter_seeds=JITTER_SEEDS, jitter=LIVE_JITTER) -> dict:
+    """E_th and J_step by (7): ``margin`` x the largest value over the nominal runs at constant
+    latencies 0 and ``budget_s`` (``seeds``) and with the live loop's latency jitter
+    (:data:`gimc_ros.sim.closedloop.LIVE_JITTER`, ``jitter_seeds``); see the module docstring."""
+    const = nominal_detector_peaks(design, (0.0, budget_s), seeds)
+    jit = nominal_detector_peaks(design, (0.0,), jitter_seeds, jitter=jitter) if jitter else const
+    pk = {k: max(const[k], jit[k]) for k in const}
     return {"energy_threshold": margin * pk["max_energy"], "step_threshold": margin * pk["max_abs_r_in_gate"],
-            **pk, "margin": margin, "latencies_s": [0.0, budget_s], "seeds": list(seeds),
-            "energy_tau_s": ENERGY_TAU_S, "gate_s": GATE_S, "profiles": [p[0] for p in DETECTOR_PROFILES]}
-
+            **pk, "constant_latency_peaks": const, "jitter_peaks": jit, "margin": margin,
+            "latencies_s": [0.0, budget_s], "seeds": list(seeds), "jitter_seeds": list(jitter_seeds),
+            "jitter": repr(jitter), "energy_tau_s": ENERGY_TAU_S, "gate_s": GATE_S,
+            "profiles": [p[0] for p in DETECTOR_PROFILES]}
 
 
 def calibrate_threshold(design: GimcDesign, budget_s: float, margin: float = MARGIN) -> dict:

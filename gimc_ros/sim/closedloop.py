@@ -5,7 +5,8 @@ and the metrics every study and the live demo report.
 Controllers: ``K0`` and ``K`` alone, ``GIMC`` (Fig. 1, q always applied) and ``GIMC_detector``
 (Fig. 2, with H and the switch: the stepper's defaults, i.e. the combined detector and the
 'evidence' rule; ``**LEGACY`` gives the detector before issue 12). Host stalls of the controller
-(``stalls``) model a loop that was late: docs/detection.md. Metrics are computed on the evaluation window of the scenario
+(``stalls``) model a loop that was late, and :class:`Jitter` the live loop's per-sample latency
+(docs/detection.md, "Calibration"). Metrics are computed on the evaluation window of the scenario
 (from the step, or from the fault), from the true gap.
 """
 from __future__ import annotations
@@ -61,6 +62,45 @@ LEGACY = dict(detector="residual", rule="latched")
 STALL_MODES = ("skip", "backlog")
 
 
+@dataclass(frozen=True)
+class Jitter:
+    """Per-sample loop latency of the live service (sample -> command applied), seeded.
+
+    Each sample's latency is lognormal (median ``median_s``, log-standard deviation ``sigma``),
+    clipped to [``min_s``, ``max_s``]; during a load *burst* (Poisson, ``burst_rate_hz``; each lasts
+    ``burst_s``) the draws are scaled by ``burst_scale``. Commands keep their order (one publisher,
+    one subscriber): a command arrives no earlier than the one before it, so after a slow sample
+    the next ones queue behind it (the simulator applies the newest one due). The defaults match
+    ``gimc bench`` at the slow end of its measured range: p50 0.27 ms, p99 ~1.5 ms,
+    p99.9 ~2.7 ms. Drawn from ``numpy.random.default_rng((seed, SALT))``: exact and deterministic
+    for a seed, independent of the sensor noise of the same seed."""
+
+    median_s: float = 0.27e-3
+    sigma: float = 0.7
+    min_s: float = 0.05e-3
+    max_s: float = 10e-3
+    burst_rate_hz: float = 0.2
+    burst_s: float = 0.3
+    burst_scale: float = 1.5
+
+    SALT = 0x717
+
+    def latencies(self, n: int, seed: int) -> np.ndarray:
+        """Arrival offsets (s) of the commands of samples 0..n-1 after their sample instants."""
+        rng = np.random.default_rng((seed, self.SALT))
+        lat = self.median_s * np.exp(self.sigma * rng.standard_normal(n))
+        nb = rng.poisson(self.burst_rate_hz * n * TS_S)
+        for k0 in rng.integers(0, n, nb):
+            lat[k0:k0 + int(round(self.burst_s / TS_S))] *= self.burst_scale
+        lat = np.clip(lat, self.min_s, self.max_s)
+        arrival = np.maximum.accumulate(np.arange(n) * TS_S + lat)  # in order
+        return arrival - np.arange(n) * TS_S
+
+
+#: the live loop's latency (``gimc bench``: p50 0.25-0.3 ms, p99 0.55-1.5 ms, p99.9 1.2-2.7 ms)
+LIVE_JITTER = Jitter()
+
+
 def make_controller(name: str, design: GimcDesign, threshold: float, **switch_kw):
     """K0, K (plain), GIMC (q always on), GIMC_detector (switch: the stepper's defaults) or
     GIMC_legacy (GIMC_detector with :data:`LEGACY`, the detector before issue 12)."""
@@ -92,12 +132,14 @@ def _stall_samples(stalls, n: int) -> np.ndarray:
 def simulate(design: GimcDesign, controller: str, scenario: Scenario, threshold: float,
              latency_s: float = 0.0, noise_std_m: float = 2e-6, seed: int = 1,
              step_m: float = STEP_M, step_back_s: float | None = None, stalls=(),
-             stall_mode: str = "skip", hold_on_stall: bool = False, **switch_kw) -> Trace:
+             stall_mode: str = "skip", hold_on_stall: bool = False, jitter: Jitter | None = None,
+             **switch_kw) -> Trace:
     """Closed loop: sample, step the controller, queue the command ``latency_s`` later (the
     timing model of the ROS service), integrate one sample. ``switch_kw`` go to
     :class:`GimcStepper` (detector, rule, ramp_s, switch_init, ...). ``stalls``: (t_s,
     duration_s) in which the controller does not run (:data:`STALL_MODES`); ``hold_on_stall``:
-    it calls ``hold_evidence(missed samples)`` when it resumes, as the controller node does."""
+    it calls ``hold_evidence(missed samples)`` when it resumes, as the controller node does.
+    ``jitter``: per-sample latency (:class:`Jitter`, seeded by ``seed``) added to ``latency_s``."""
     if stall_mode not in STALL_MODES:
         raise ValueError(f"stall_mode {stall_mode!r} is not one of {STALL_MODES}")
     sim = MaglevSimulator(SimConfig(params=design.params, noise_std_m=noise_std_m, seed=seed))
@@ -106,6 +148,7 @@ def simulate(design: GimcDesign, controller: str, scenario: Scenario, threshold:
     out = {k: np.zeros(n) for k in ("t", "gap", "ref", "cur", "cmd", "r", "f", "e")}
     flags = {k: np.zeros(n, dtype=bool) for k in ("sw", "gated", "held")}
     stalled = _stall_samples(stalls, n)
+    lat = np.full(n, latency_s) if jitter is None else latency_s + jitter.latencies(n, seed)
     queue, missed = [], 0
     faults = sorted(scenario.faults)
     fi = 0
@@ -132,7 +175,7 @@ def simulate(design: GimcDesign, controller: str, scenario: Scenario, threshold:
             queue.clear()
             missed = 0
             res = ctl.step(y, ref)
-            sim.command(res.current_A, latency_s)
+            sim.command(res.current_A, float(lat[k]))
         out["t"][k] = t
         out["gap"][k] = sim.gap_m
         out["ref"][k] = X + ref
