@@ -21,7 +21,7 @@
     ramp_s: 0.0
     # --- read-only (start-up only) ---
     # a finite float in (0, 1e-06] m^2: E_th on the energy statistic (EWMA of (f - r)^2, tau 0.3 s); default: the calibrated value stored with the controllers
-    energy_threshold: 3.902436261681033e-11
+    energy_threshold: 4.4890130153730625e-10
     # a finite float in [0, 2] s: after the loop was late (stamp gap, late stamp, plant stall): this long (+ the missed samples) no evidence switches on (hold_evidence; window by gimc study stall)
     evidence_hold_s: 0.2
     # an int in [0, 99]: SCHED_FIFO priority of the measurement -> command thread (0: normal; refused without CAP_SYS_NICE / an rtprio limit: then a WARN and normal scheduling)

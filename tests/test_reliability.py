@@ -132,30 +132,46 @@ def test_lost_controller_plant_reports_drop_reset_and_new_controller_catches(nod
 
 def test_bad_measurements_are_held_counted_and_reported(nodes, probe):
     """NaN, +/-inf and impossible gaps published on `gap` (by this test, no plant): the
-    controller holds its previous command for each, counts them and reports WARN."""
+    controller answers each with exactly its previous command, counts them and reports WARN."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
     from sensor_msgs.msg import Range
 
-    from gimc_ros.ros.qos import SENSOR_QOS
+    from gimc_ros.ros.qos import DIAG_QOS, SENSOR_QOS
 
     nodes.start("controller")
-    cmds = []
-    probe.s.subscribe("coil_current", lambda m: cmds.append(m.effort[0]))  # best effort, like the plant
+    cmds = {}  # sample index (from the echoed stamp) -> command
+    probe.s.subscribe("coil_current", lambda m: cmds.__setitem__(m.header.stamp.nanosec // 1_000_000, m.effort[0])
+                      if m.header.stamp.sec == 1000 else None)
+    levels = []
+    probe.s.node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: levels.extend(
+        (int.from_bytes(st.level, "little") if isinstance(st.level, bytes) else st.level, st.message)
+        for st in m.status if st.name.startswith("/controller")), DIAG_QOS)
     pub = probe.s.node.create_publisher(Range, "gap", SENSOR_QOS)
     # the probe's own raw gap reader is one subscriber; the controller is the second
     _wait(lambda: pub.get_subscription_count() > 1, 30, "the controller's gap subscription")
     time.sleep(0.5)
     seq = [X] * 20 + [float("nan"), float("inf"), -float("inf"), -1.0, 1.0] + [X] * 20
+    # then good ones for 1.5 s more, so that a periodic status falls while measurements flow
+    # (without them the controller goes stale, and ERROR takes precedence over the WARN)
+    seq += [X] * 700
     for k, gap in enumerate(seq):
         m = Range()
         m.header.stamp.sec, m.header.stamp.nanosec = 1000, k * 1_000_000
         m.range = gap
         pub.publish(m)
-        time.sleep(0.01)
-    _wait(lambda: len(cmds) >= len(seq) - 2, 10, f"the controller's answers (have {len(cmds)})")
+        time.sleep(0.002)
+    _wait(lambda: all(k in cmds for k in range(18, 26)), 10, f"the controller's answers (have {sorted(cmds)})")
+    held = [cmds[k] for k in range(19, 25)]  # sample 19 (good), then the five bad ones
+    assert len(set(held)) == 1, f"the previous command was not held: {held}"
+    assert cmds[25] != held[0] or cmds[26] != held[0]  # good measurements move it again
     d = _wait(lambda: (lambda v: v if v["bad_measurements"] >= 5 else None)(
         last_diag(probe, "/controller", "bad_measurements")[1]), 10, "bad_measurements on /diagnostics")
     assert d["bad_measurements"] == 5
-    assert all(np.isfinite(cmds)) and all(0.0 <= c <= 2.0 for c in cmds)
+    warn = DiagnosticStatus.WARN
+    warn = int.from_bytes(warn, "little") if isinstance(warn, bytes) else warn
+    _wait(lambda: any(lv == warn and "bad measurements" in msg for lv, msg in levels), 10,
+          f"a WARN about bad measurements on /diagnostics (got {levels[-3:]})")
+    assert all(np.isfinite(list(cmds.values())))
     nodes.alive()
 
 

@@ -1,0 +1,97 @@
+"""The plant's tick scheduler and the recording check, driven deterministically (no clock, no ROS)."""
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from gimc_ros.ros.recording import Bag, completeness
+from gimc_ros.sim.ticks import TickSchedule
+
+P = 1_000_000
+
+
+class FakeClock:
+    """A clock that sleeps by jumping, plus stalls injected at given deadlines."""
+
+    def __init__(self, stalls=None):
+        self.t = 0
+        self.stalls = dict(stalls or {})  # deadline index k -> extra ns before the wake-up returns
+        self.k = 0
+
+    def now(self):  # time passes by 1 us per reading (a busy-wait terminates)
+        self.t += 1000
+        return self.t
+
+    def sleep_until(self, deadline):
+        if deadline > self.t:
+            self.t = deadline
+        self.t += self.stalls.pop(self.k, 0)
+
+
+def run(clock, n, lead=150_000):
+    ts = TickSchedule(P, lead_ns=lead, clock=clock.now, sleep_until_ns=clock.sleep_until)
+    ts.start(10 * P)
+    out = []
+    for _ in range(n):
+        clock.k = ts.k
+        skip = ts.wake()
+        late = ts.spin_to_deadline()
+        out.append((ts.k, ts.deadline_ns(), skip, late))
+        ts.advance()
+    return ts, out
+
+
+def test_on_time_ticks_publish_on_the_deadline():
+    ts, out = run(FakeClock(), 5)
+    assert [d for _, d, _, _ in out] == [(10 + k) * P for k in range(5)]
+    assert all(skip == 0 and 0 <= late <= 1000 for _, _, skip, late in out)
+    assert ts.skips == 0
+
+
+def test_a_stall_moves_the_schedule_on_by_whole_periods_and_is_counted():
+    # sample 3 wakes 7.3 ms late (the process stalled): no burst of 7 replayed ticks; the schedule
+    # moves on by 8 periods, sample 3 is published at its new deadline, and later ones follow
+    clock = FakeClock({3: 7_300_000 + 150_000})
+    ts, out = run(clock, 6)
+    k3 = out[3]
+    assert k3[2] == 8 * P and ts.skips == 1 and ts.skipped_ns == 8 * P
+    assert k3[1] == (10 + 3 + 8) * P  # its deadline after the shift
+    assert k3[3] == pytest.approx(7_300_000, abs=5000)  # lateness reported = the stall
+    assert [d for _, d, _, _ in out[4:]] == [(10 + k + 8) * P for k in (4, 5)]
+    assert all(skip == 0 for _, _, skip, _ in out[4:])
+
+
+def test_a_late_wake_below_the_stall_limit_is_not_a_skip():
+    ts, out = run(FakeClock({2: 4_000_000 + 150_000}), 4)
+    assert ts.skips == 0 and out[2][3] == pytest.approx(4_000_000, abs=5000)  # late, counted, not skipped
+
+
+def _bag(gap_stamps, cmd_stamps, residuals):
+    def msgs(stamps):
+        return [SimpleNamespace(header=SimpleNamespace(stamp=SimpleNamespace(sec=s // 10**9, nanosec=s % 10**9)))
+                for s in stamps]
+    b = Bag(path=None)
+    for name, m in (("/gap", msgs(gap_stamps)), ("/coil_current", msgs(cmd_stamps)),
+                    ("/residual", [SimpleNamespace(data=0.0)] * residuals)):
+        b.messages[name] = m
+        b.counts[name] = len(m)
+    return b
+
+
+def test_completeness_finds_dropped_and_mismatched_samples():
+    stamps = [10**9 + k * P for k in range(100)]
+    whole = _bag(stamps, stamps, 100)
+    res = completeness(whole, {"published": 100}, {"published": 100})
+    assert res["complete"] is False  # residual_f and switch_state were not recorded at all
+    assert res["topics"]["gap"]["missing"] == 0 and res["topics"]["residual_f"]["missing"] == 100
+    dropped = _bag(stamps[:50] + stamps[53:], stamps, 97)
+    res = completeness(dropped, {"published": 100}, {"published": 100})
+    assert res["topics"]["gap"]["missing"] == 3 and res["topics"]["residual"]["missing"] == 3
+    assert res["commands_echo_recorded_samples"] == 97  # 3 commands name samples not in the bag
+    shuffled = _bag(stamps[:10] + [stamps[5]] + stamps[10:], stamps, 100)
+    assert completeness(shuffled, {"published": 101}, {"published": 100})["gap_stamps_increasing"] is False
+    wrong = _bag(stamps, [s + 400_000 for s in stamps], 100)  # commands echo no recorded stamp
+    assert completeness(wrong, {"published": 100}, {"published": 100})["commands_echo_recorded_samples"] == 0
+    assert np.all(np.diff(whole.stamps_ns("gap")) == P)
