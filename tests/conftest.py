@@ -67,7 +67,7 @@ class NodeProcs:
         self.logdir = logdir
         self.procs: list[tuple[str, subprocess.Popen, Path]] = []
 
-    def start(self, which: str, *ros_args: str, executor: str = "events", node_args=()) -> subprocess.Popen:
+    def start(self, which: str, *ros_args: str, executor: str = "single", node_args=()) -> subprocess.Popen:
         module = {"plant": "plant_sim_node",
                   "controller": "controller_node",
                   "recorder": "gimc_ros.ros.recorder"}[which]

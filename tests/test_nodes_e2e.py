@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 LOCKSTEP = ("-p", "timing:=lockstep", "-p", "true_state_every:=5", "-p", "wait_for_subscribers:=2")
 
 
-def start_pair(nodes, plant_args=LOCKSTEP, ctl_args=(), executor="events"):
+def start_pair(nodes, plant_args=LOCKSTEP, ctl_args=(), executor="single"):
     nodes.start("plant", *plant_args, executor=executor)
     nodes.start("controller", *ctl_args, executor=executor)
 

@@ -27,10 +27,12 @@ import rclpy
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 
-from .process import EXECUTORS, init_rclpy, make_executor, spin_until_shutdown, write_stats
+from .process import EXECUTORS, init_rclpy, make_executor, node_log, raise_dds_threads, spin_until_shutdown, write_stats
 from .qos import msg_class, qos_for
 from .recording import BagWriter
 from .topics import TOPICS
+
+RT_PRIORITY = 40  #: the receive threads' SCHED_FIFO priority, below the nodes' loops (50)
 
 
 def _qos(kind: str, depth: int) -> QoSProfile:
@@ -95,6 +97,9 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     ap.add_argument("--executor", choices=EXECUTORS, default=os.environ.get("GIMC_EXECUTOR", "events"))
     ap.add_argument("--stats-out", default=None, metavar="PATH", help="per-topic counts as JSON at exit")
+    ap.add_argument("--rt-priority", type=int, default=RT_PRIORITY,
+                    help=f"SCHED_FIFO priority of the receive threads (default {RT_PRIORITY}, below the nodes' 50; "
+                         "0: normal scheduling)")
     ours = ap.parse_args(remove_ros_args(argv)[1:])
     topics = list(dict.fromkeys(t.strip() for t in ours.topics.split(",") if t.strip()))  # no repeats
     bad = [t for t in topics if t not in TOPICS]
@@ -115,6 +120,9 @@ def main(argv=None) -> int:
         print(f"recorder_node: {e}", file=sys.stderr)
         rclpy.shutdown()
         return 2
+    # the nodes' loops run at SCHED_FIFO: at normal priority this process's receive threads could
+    # wait long enough for DDS to drop best-effort samples (measured: 178 of 30000 in one CI run)
+    raise_dds_threads(ours.rt_priority, node_log(node))
     if ours.duration is not None:
         node.create_timer(ours.duration, stop.set)
     result = {}
@@ -123,7 +131,6 @@ def main(argv=None) -> int:
     if ours.stats_out:
         write_stats(ours.stats_out, {"recorded": result, "bag": ours.out})
     return 0
-
 
 
 if __name__ == "__main__":
