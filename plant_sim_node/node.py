@@ -114,6 +114,7 @@ class PlantSimNode(ValidatedNode):
         self._ev_i = 0
         self._started = False
         self._state_due = False
+        self._state_every = self.v["true_state_every"]
         self._sent_ns = 0
 
     # ---------------------------------------------------------------- executor side
@@ -175,7 +176,8 @@ class PlantSimNode(ValidatedNode):
             k = self.ticks.k
             if not self.lockstep:
                 self._wake(k)
-            self._drain_commands()  # late answers of the last sample, before it is integrated
+                self._drain_commands()  # late answers of the last sample, before it is integrated
+                # (lockstep ignores an answer after its timeout: it is taken, unmatched, in the wait)
             gap = self._sample(k)
             if not self.lockstep:
                 self._record_lateness(k, self.ticks.spin_to_deadline())
@@ -252,7 +254,7 @@ class PlantSimNode(ValidatedNode):
             self.probe["pub"].put(k, p1 - p0)
             self.probe["slot"].put(k, k + self.ticks.skipped_ns // self.period_ns)
         self.published += 1
-        if k % self.v["true_state_every"] == 0:  # packed now (the state at t_k), sent after the command
+        if k % self._state_every == 0:  # packed now (the state at t_k), sent after the command
             sim = self.sim
             self._state_buf.pack(s, ns, sim.gap_m, sim.vel_m_s, sim.current_A)
             self._state_due = True

@@ -81,7 +81,9 @@ def test_nominal_lockstep_levitates_without_switching(nodes, probe):
 
 # ------------------------------------------------------------------------------------ (b)
 def test_delay_fault_switches_to_k_and_oscillation_decays(nodes, probe):
-    start_pair(nodes)
+    # the latched rule: the subject is the switch-on and the decay under K (the default rule's
+    # switch-back probes K0 after 5 s, and is tested offline on every sweep cell)
+    start_pair(nodes, ctl_args=("-p", "rule:=latched"))
     probe.wait_sim(1.0, timeout=60, procs=nodes)
     ok, reason = probe.s.set_param("/plant_sim", "delay_s", 0.0015)
     assert ok, reason
