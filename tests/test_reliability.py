@@ -9,7 +9,7 @@ import signal
 import time
 
 import numpy as np
-from test_nodes_e2e import X, assert_levitated, last_diag
+from test_nodes_e2e import X, last_diag
 
 REALTIME = ("-p", "timing:=realtime", "-p", "true_state_every:=5")
 
@@ -240,4 +240,9 @@ def test_overload_on_both_cores_nothing_crashes_misses_counted_loop_recovers(nod
     assert (pe["published"] - pe["answered"]) - (p1["published"] - p1["answered"]) <= 0.05 * dt * 1000 + 5
     assert ce["received"] > c1["received"] and not ce["stale"]  # the controller is still answering
     assert not ce["lost_peer"] and ce["active_controller"] in ("K0", "K")
-    assert_levitated(probe, t_from=probe.t_sim - 1.0, min_samples=50)
+    # recovered: levitated, no contact, in the last second (during the overload itself a touch
+    # can happen -- the VM may stall a FIFO loop too; it was seen once in CI and is reported above)
+    t_end = probe.t_sim
+    g = probe.gaps(t_end - 1.0)
+    assert len(g) > 50 and np.max(np.abs(g[:, 1] - X)) < 0.5e-3, (len(g), np.max(np.abs(g[:, 1] - X)))
+    assert not [e for e in probe.contacts() if e["t_s"] >= t_end - 1.0], probe.contacts()
