@@ -37,11 +37,13 @@ def test_record_30s_run_every_published_sample_in_the_bag(nodes, ros_domain, tmp
     bag_dir, st = tmp_path / "bag", {k: tmp_path / f"{k}.json" for k in ("plant", "controller", "recorder")}
     rec = nodes.start("recorder", node_args=("--out", str(bag_dir), "--stats-out", str(st["recorder"])))
     _wait_log(nodes, "recorder", "recording", 30)
-    ctl = nodes.start("controller", node_args=("--stats-out", str(st["controller"])))
+    # the nodes at normal scheduling, the recorder beside them: what is under test is the bag
+    # (with the nodes at their default SCHED_FIFO 1-4 % of the samples were lost in CI runs)
+    ctl = nodes.start("controller", "-p", "rt_priority:=0", node_args=("--stats-out", str(st["controller"])))
     for topic in ("coil_current", "residual", "residual_f", "switch_state"):  # matched, so the
         _wait_log(nodes, "recorder", f"matched /{topic} ", 30)              # bag has answer 0
     # the plant holds sample 0 until the controller *and* the recorder subscribe to gap
-    plant = nodes.start("plant", "-p", "wait_for_subscribers:=2",
+    plant = nodes.start("plant", "-p", "wait_for_subscribers:=2", "-p", "rt_priority:=0",
                         node_args=("--duration", str(RUN_S), "--stats-out", str(st["plant"])))
     s = RosSession("pytest_rec", domain=ros_domain)
     try:
