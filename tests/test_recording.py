@@ -39,7 +39,9 @@ def test_record_30s_run_every_published_sample_in_the_bag(nodes, ros_domain, tmp
     _wait_log(nodes, "recorder", "recording", 30)
     # the nodes at normal scheduling, the recorder beside them: what is under test is the bag
     # (with the nodes at their default SCHED_FIFO 1-4 % of the samples were lost in CI runs)
-    ctl = nodes.start("controller", "-p", "rt_priority:=0", node_args=("--stats-out", str(st["controller"])))
+    # and the latched rule, whose switch stays on after the fault (the content checks below)
+    ctl = nodes.start("controller", "-p", "rt_priority:=0", "-p", "rule:=latched",
+                      node_args=("--stats-out", str(st["controller"])))
     for topic in ("coil_current", "residual", "residual_f", "switch_state"):  # matched, so the
         _wait_log(nodes, "recorder", f"matched /{topic} ", 30)              # bag has answer 0
     # the plant holds sample 0 until the controller *and* the recorder subscribe to gap

@@ -236,8 +236,8 @@ def test_overload_on_both_cores_nothing_crashes_misses_counted_loop_recovers(nod
           "rate %.0f Hz, answered %.0f Hz, latency p99 %.0f us"
           % (len(hogs), cost, np.max(np.abs(g[:, 1] - X)) * 1e3, probe.contacts(), pe["rate_hz"],
              pe["answer_rate_hz"], pe["latency_p99_us"]))
-    for v in cost.values():
-        assert v >= 0  # counters only count up
+    for k, v in cost.items():  # counters only count up; "unanswered" may lose the one in flight
+        assert v >= (-2 if "unanswered" in k else 0), (k, v)
     # the load was real: the hogs had most of both cores (what the loops lost is counted above;
     # at SCHED_FIFO it is near zero, at normal scheduling hundreds of late ticks)
     assert hog_cpu_s > 0.5 * 5.0 * len(os.sched_getaffinity(0)), hog_cpu_s
