@@ -47,8 +47,11 @@ from .status import ControllerStatus
 TS_NS = int(round(TS_S * 1e9))
 RING = 4096
 MISSED_GAP_NS = TS_NS * 3 // 2  #: a stamp gap this long means samples were missed
-#: a measurement older than this when taken (two periods) means the loop itself was late
-LATE_STAMP_NS = 2 * TS_NS
+#: a measurement older than this when taken means the loop itself stalled (5 ms: the plant's own
+#: stall limit and the shortest stall of the hold-window study; the latency jitter below it is
+#: covered by the thresholds' calibration, and holding on every late sample kept the detector
+#: held for long stretches on a loaded machine)
+LATE_STAMP_NS = 5 * TS_NS
 NS = 1_000_000_000
 PROBE_CAPACITY = 600_000  #: --stats-out: 10 min at 1 kHz, preallocated
 
