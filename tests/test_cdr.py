@@ -105,8 +105,8 @@ def test_joint_state_bytes(sec, ns, e):
     assert back.header.frame_id == "" and list(back.name) == ["coil"]
     assert len(back.position) == 0 and len(back.velocity) == 0
     assert list(back.effort) == [e] or (math.isnan(e) and math.isnan(back.effort[0]))
-    assert cdr.is_joint_state_coil(theirs) and cdr.is_joint_state_coil(ours)
-    assert cdr.unpack_joint_state_coil(theirs) == (sec, ns, e)
+    if not math.isnan(e):  # the loop's reader, fast path, on rclpy's bytes and on ours
+        assert cdr.unpack_command(theirs[:cdr.JS_SIZE]) == cdr.unpack_command(ours) == (sec, ns, e)
     assert cdr.unpack_joint_state(theirs) == (sec, ns, "", ["coil"], [], [], [e])
 
 
@@ -115,7 +115,7 @@ def test_joint_state_general_parser():
     m.header.stamp.sec, m.header.frame_id = 9, "base"
     m.name, m.position, m.velocity, m.effort = ["a", "coil2"], [1.0, 2.0], [], [3.0, 4.0]
     b = serialize_message(m)
-    assert not cdr.is_joint_state_coil(b)
+    assert cdr.unpack_command(b) == (9, 0, 3.0)  # not the fast layout: the general parser
     assert cdr.unpack_joint_state(b) == (9, 0, "base", ["a", "coil2"], [1.0, 2.0], [], [3.0, 4.0])
 
 

@@ -37,8 +37,6 @@ import numpy as np
 from ..ros.session import ros_env
 from ..sim.realtime import percentiles_us
 
-STAGES = ("wake_late", "gap_publish", "to_controller", "unpack", "step", "command_publish",
-          "to_plant", "apply", "latency", "monitor_publish")
 DEFAULT_FLOOR = Path(__file__).resolve().parents[3] / "shared" / "floor" / "run.sh"
 
 #: SCHED_FIFO priority asked for by our nodes (refused gracefully, and logged, without the right);

@@ -86,10 +86,6 @@ class RangePacker:
         self._pr(b, self.off_range, range_m)
         return b
 
-    def set_variance(self, v: float) -> None:
-        _F32.pack_into(self.buf, self.off_variance, v)
-
-
 class RangeFields:
     """All fields of a Range, from :func:`unpack_range_full`."""
 
@@ -159,10 +155,6 @@ class JointStatePacker:
         return b
 
 
-_JS_TEMPLATE = bytes(_joint_state_template("coil")[0])
-_JS_FIXED = _JS_TEMPLATE[12:JS_OFF_EFFORT]  # frame_id '' .. effort length, incl. zero padding
-
-
 def unpack_command(b, _u=_I32U32.unpack_from, _f=_F64.unpack_from):
     """Once per sample: (sec, nanosec, effort[0]) of a serialised JointState command; the fast
     path for the controller's layout (60 bytes, no position / velocity, one effort: checked on
@@ -173,23 +165,6 @@ def unpack_command(b, _u=_I32U32.unpack_from, _f=_F64.unpack_from):
         return sec, ns, _f(b, JS_OFF_EFFORT)[0]
     sec, ns, _, _, _, _, effort = unpack_joint_state(b)
     return sec, ns, (effort[0] if effort else float("nan"))
-
-
-def unpack_joint_state_coil(b, _u=_I32U32.unpack_from, _f=_F64.unpack_from):
-    """(sec, nanosec, effort[0]) of a JointState in the exact layout name=['coil'], frame_id '',
-    no position/velocity (what our controller sends: the fast path, no checks). Use
-    :func:`unpack_joint_state` for anything else."""
-    sec, ns = _u(b, 4)
-    return sec, ns, _f(b, JS_OFF_EFFORT)[0]
-
-
-def is_joint_state_coil(b) -> bool:
-    """True if ``b`` has exactly the layout :func:`unpack_joint_state_coil` assumes (padding
-    bytes, which other serializers need not zero, are not compared)."""
-    if len(b) < JS_SIZE:
-        return False
-    return (b[12:17] == _JS_FIXED[0:5] and b[20:33] == _JS_FIXED[8:21]
-            and b[36:48] == _JS_FIXED[24:36])
 
 
 def unpack_joint_state(b) -> tuple[int, int, str, list, list, list, list]:
