@@ -48,13 +48,15 @@ def cmd_design(args) -> int:
 
 def cmd_sim(args) -> int:
     from ..control.design import GimcDesign, load_threshold
-    from ..experiments.scenarios import SCENARIOS, run_scenarios
+    from ..experiments.scenarios import SCENARIO_DIR, SCENARIOS, run_scenarios
 
     if args.list:
         for s in SCENARIOS.values():
-            print(f"{s.name:16s} {s.description}")
+            print(f"{s.name:16s} {s.description}  ({SCENARIO_DIR / (s.name + '.yaml')})")
         return 0
-    names = list(SCENARIOS) if args.scenario == "all" else [args.scenario]
+    if args.scenario_file is not None:
+        return _sim_file(args)
+    names = list(SCENARIOS) if args.scenario in (None, "all") else [args.scenario]
     for n in names:
         if n not in SCENARIOS:
             print(f"unknown scenario {n!r}; choose from {list(SCENARIOS)} or 'all'", file=sys.stderr)
@@ -66,6 +68,33 @@ def cmd_sim(args) -> int:
         print(f"== {n}: {SCENARIOS[n].description}  -> {out / (n + '.png')}")
         print(scenario_table(mets))
     payload = all_metrics[names[0]] if len(names) == 1 else all_metrics
+    (out / "metrics.json").write_text(json.dumps(payload, indent=2))
+    print(f"wrote {out / 'metrics.json'}")
+    return 0
+
+
+def _sim_file(args) -> int:
+    """``gimc sim --scenario-file``: validate (exit 2 on a bad file, nothing run), run every
+    controller and seed, write the plot of the first seed and metrics.json."""
+    from ..control.design import GimcDesign, load_threshold
+    from ..experiments.scenarios import run_scenario_file
+    from ..ros.scenario_file import ScenarioFileError, load_scenario_file
+
+    try:
+        sf = load_scenario_file(args.scenario_file)
+    except ScenarioFileError as e:
+        print(f"gimc sim: {e}", file=sys.stderr)
+        return 2
+    thr = load_threshold() if args.threshold is None else args.threshold
+    lat = sf.latency_s if args.latency is None else args.latency
+    out = Path(args.out)
+    res = run_scenario_file(GimcDesign.build(), sf, thr, out, lat)
+    for seed in sf.seeds:
+        print(f"== {sf.name} (seed {seed}, latency {lat * 1e3:g} ms): {sf.description}  -> {out / (sf.name + '.png')}")
+        print(scenario_table({c: r[seed] for c, r in res.items()}))
+    payload = {"scenario": sf.name, "file": str(Path(args.scenario_file).resolve()), "description": sf.description,
+               "threshold_m": thr, "latency_s": lat, "noise_std_m": sf.noise_std_m, "seeds": list(sf.seeds),
+               "metrics": {c: {str(seed): {k: m[k] for k in sf.metrics} for seed, m in r.items()} for c, r in res.items()}}
     (out / "metrics.json").write_text(json.dumps(payload, indent=2))
     print(f"wrote {out / 'metrics.json'}")
     return 0
@@ -148,11 +177,14 @@ def add_subcommands(sub) -> None:
     p.add_argument("--timeout", type=bounded(float, 0, 3600, lo_open=True, unit="s"), default=60.0,
                     help="time limit of each slycot call (s)")
     p.set_defaults(func=cmd_design)
-    p = sub.add_parser("sim", help="run the paper's experiments offline on the nonlinear simulator")
-    p.add_argument("--scenario", default="all")
-    p.add_argument("--list", action="store_true")
+    p = sub.add_parser("sim", help="run the paper's experiments (or a scenario file) offline on the nonlinear simulator")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--scenario", default=None, help="a shipped scenario (--list) or 'all' (the default)")
+    g.add_argument("--scenario-file", default=None, help="a scenario file of one's own (docs/scenario-files.md)")
+    g.add_argument("--list", action="store_true")
     p.add_argument("--out", default="out/sim")
-    p.add_argument("--latency", type=bounded(float, 0, 0.01, unit="s"), default=0.0, help="loop latency of the timing model (s)")
+    p.add_argument("--latency", type=bounded(float, 0, 0.01, unit="s"), default=None,
+                   help="loop latency of the timing model (s; default: the scenario's latency_s)")
     p.add_argument("--threshold", type=bounded(float, 0, 0.01, lo_open=True, unit="m"), default=None,
                     help="J_th (default: the calibrated one)")
     p.set_defaults(func=cmd_sim)

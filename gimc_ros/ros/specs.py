@@ -10,7 +10,7 @@ from ..control.design import load_detector_thresholds
 from ..control.detector import SWITCH_RULES
 from ..control.plant import NOMINAL
 from ..control.stepper import DETECTORS, EVIDENCE_HOLD_S, MODES, SWITCH_INITS
-from .params import ParamSpec
+from .paramspec import ParamSpec
 
 INT32_MAX = 2**31 - 1
 

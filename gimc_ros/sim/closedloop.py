@@ -23,6 +23,10 @@ from .simulator import MaglevSimulator, SimConfig
 CONTROLLERS = ("K0", "K", "GIMC", "GIMC_detector")
 STEP_M = 1e-3  #: the paper's reference step (m)
 OSCILLATION_RMS_M = 10e-6  #: error std over the last 0.3 s above this = a sustained oscillation
+#: the keys of :func:`metrics`, in its order
+METRIC_KEYS = ("levitated", "contact_events", "iae", "max_abs_deviation_m", "final_rms_error_m", "oscillating",
+               "peak_abs_r", "switch_times_s", "switches", "current_min_A", "current_max_A", "saturated_commands",
+               "overshoot_pct", "rise_time_s", "settling_time_s")
 
 
 @dataclass
@@ -34,6 +38,12 @@ class Scenario:
     faults: list = field(default_factory=list)  #: (t_s, attribute, value) applied to the simulator
     window_start_s: float = 0.0  #: start of the evaluation window
     controllers: tuple = CONTROLLERS
+    #: (t_s, reference_m) set-point events (offsets from X), each from its sample on; instead of
+    #: ``step_time_s`` (a scenario has one or the other). Scenario files give these.
+    references: list = field(default_factory=list)
+    #: plant parameters at t = 0 (SimConfig fields; ``mass_kg`` is set after the equilibrium
+    #: current, as plant_sim_node does; the noise is simulate's ``noise_std_m``)
+    plant: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -117,6 +127,25 @@ def make_controller(name: str, design: GimcDesign, threshold: float, **switch_kw
     raise ValueError(f"controller {name!r} is not one of {CONTROLLERS + ('GIMC_legacy',)}")
 
 
+def _reference_profile(scenario: Scenario, n: int, step_m: float, step_back_s: float | None) -> list:
+    """The set-point offset of each sample: the scenario's reference events (the first sample with
+    ``k Ts >= t_s``, to 1e-12 s, as the faults; equal times in the given order), or the legacy
+    step (``step_m`` from ``step_time_s`` on, back to 0 from ``step_back_s``)."""
+    t = np.arange(n) * TS_S
+    ref = np.zeros(n)
+    if scenario.references:
+        if scenario.step_time_s is not None or step_back_s is not None or step_m != STEP_M:
+            raise ValueError("a scenario with reference events takes no step_time_s, step_m or step_back_s")
+        for t_s, value in sorted(scenario.references, key=lambda e: e[0]):
+            ref[t >= t_s - 1e-12] = value
+        return ref.tolist()
+    if scenario.step_time_s is not None:
+        ref[t >= scenario.step_time_s] = step_m
+    if step_back_s is not None:
+        ref[t >= step_back_s] = 0.0
+    return ref.tolist()
+
+
 def _stall_samples(stalls, n: int) -> np.ndarray:
     """Per sample: 0 = the controller runs, 1 = stalled, 2 = first sample after a stall."""
     st = np.zeros(n, dtype=np.int8)
@@ -139,10 +168,19 @@ def simulate(design: GimcDesign, controller: str, scenario: Scenario, threshold:
     :class:`GimcStepper` (detector, rule, ramp_s, switch_init, ...). ``stalls``: (t_s,
     duration_s) in which the controller does not run (:data:`STALL_MODES`); ``hold_on_stall``:
     it calls ``hold_evidence(missed samples)`` when it resumes, as the controller node does.
-    ``jitter``: per-sample latency (:class:`Jitter`, seeded by ``seed``) added to ``latency_s``."""
+    ``jitter``: per-sample latency (:class:`Jitter`, seeded by ``seed``) added to ``latency_s``.
+    Faults (plant parameters) apply at the first sample with ``k Ts >= t_s``, equal times in the
+    given order, before that sample's measurement (as plant_sim_node); ``scenario.plant`` sets
+    parameters at t = 0."""
     if stall_mode not in STALL_MODES:
         raise ValueError(f"stall_mode {stall_mode!r} is not one of {STALL_MODES}")
-    sim = MaglevSimulator(SimConfig(params=design.params, noise_std_m=noise_std_m, seed=seed))
+    plant = dict(scenario.plant)
+    mass = plant.pop("mass_kg", None)
+    if "noise_std_m" in plant:
+        raise ValueError("the sensor noise is simulate's noise_std_m argument, not a Scenario.plant entry")
+    sim = MaglevSimulator(SimConfig(params=design.params, noise_std_m=noise_std_m, seed=seed, **plant))
+    if mass is not None:
+        sim.mass_kg = float(mass)
     ctl = make_controller(controller, design, threshold, **switch_kw)
     n = int(round(scenario.duration_s / TS_S))
     out = {k: np.zeros(n) for k in ("t", "gap", "ref", "cur", "cmd", "r", "f", "e")}
@@ -150,7 +188,8 @@ def simulate(design: GimcDesign, controller: str, scenario: Scenario, threshold:
     stalled = _stall_samples(stalls, n)
     lat = np.full(n, latency_s) if jitter is None else latency_s + jitter.latencies(n, seed)
     queue, missed = [], 0
-    faults = sorted(scenario.faults)
+    faults = sorted(scenario.faults, key=lambda f: f[0])
+    refs = _reference_profile(scenario, n, step_m, step_back_s)
     fi = 0
     X = design.params.gap_op_m
     res = ctl.result
@@ -159,9 +198,7 @@ def simulate(design: GimcDesign, controller: str, scenario: Scenario, threshold:
         while fi < len(faults) and faults[fi][0] <= t + 1e-12:
             setattr(sim, faults[fi][1], faults[fi][2])
             fi += 1
-        ref = step_m if scenario.step_time_s is not None and t >= scenario.step_time_s else 0.0
-        if step_back_s is not None and t >= step_back_s:
-            ref = 0.0
+        ref = refs[k]
         y = sim.measure()
         if stalled[k] == 1:
             missed += 1
@@ -193,8 +230,33 @@ def simulate(design: GimcDesign, controller: str, scenario: Scenario, threshold:
                  flags["held"])
 
 
+def _step_segment(tr: Trace, scenario: Scenario, step_m: float):
+    """(samples, time origin, size) of the step the step metrics describe, or None: the legacy
+    step over the whole window; with reference events, the first change of the set-point at or
+    after the window start, up to the next change."""
+    if not scenario.references:
+        if scenario.step_time_s is None:
+            return None
+        return tr.t_s >= scenario.window_start_s - 1e-12, scenario.window_start_s, step_m
+    final = {}
+    for t_s, value in sorted(scenario.references, key=lambda e: e[0]):
+        final[t_s] = value  # equal times: the last one is in force
+    changes, prev = [], 0.0
+    for t_s, value in final.items():
+        if value != prev:
+            changes.append((t_s, value - prev))
+            prev = value
+    later = [c for c in changes if c[0] >= scenario.window_start_s - 1e-12]
+    if not later:
+        return None
+    t0, size = later[0]
+    t_end = later[1][0] if len(later) > 1 else np.inf
+    return (tr.t_s >= t0 - 1e-12) & (tr.t_s < t_end - 1e-12), t0, size
+
+
 def metrics(tr: Trace, scenario: Scenario, step_m: float = STEP_M) -> dict:
-    """Step-response and stability metrics on the evaluation window (2 % settling band)."""
+    """Step-response and stability metrics on the evaluation window (2 % settling band); the step
+    metrics (overshoot, rise and settling time) describe the step of :func:`_step_segment`."""
     w = tr.t_s >= scenario.window_start_s - 1e-12
     t = tr.t_s[w] - scenario.window_start_s
     err = tr.gap_m[w] - tr.ref_m[w]
@@ -219,9 +281,12 @@ def metrics(tr: Trace, scenario: Scenario, step_m: float = STEP_M) -> dict:
         "current_max_A": float(np.max(tr.current_A)),
         "saturated_commands": tr.saturated,
     }
-    if scenario.step_time_s is not None:
+    step = _step_segment(tr, scenario, step_m)
+    if step is not None:
+        seg, t0, size = step
+        t = tr.t_s[seg] - t0
         # normalised response: 0 at the pre-step set-point, 1 at the new one
-        resp = (tr.gap_m[w] - (tr.ref_m[w][0] - step_m)) / step_m
+        resp = (tr.gap_m[seg] - (tr.ref_m[seg][0] - size)) / size
         i10 = np.flatnonzero(resp >= 0.1)
         i90 = np.flatnonzero(resp >= 0.9)
         m["overshoot_pct"] = float(max(0.0, (np.max(resp) - 1.0) * 100.0))
