@@ -152,7 +152,37 @@ def cmd_bench_step(args) -> int:
     return 0
 
 
+def scheduler_address(text: str) -> str:
+    """argparse ``type`` of ``gimc study --scheduler``: a Dask address (or 'local-dask'), and Dask installed."""
+    import argparse
+
+    from ..experiments.parallel import DASK_MISSING, check_scheduler, dask_available
+
+    try:
+        check_scheduler(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    if not dask_available():
+        raise argparse.ArgumentTypeError(DASK_MISSING)
+    return text
+
+
+def add_study_backend_options(p) -> None:
+    """``--workers``, ``--scheduler``, ``--progress`` of ``gimc study`` (where the cells run)."""
+    import argparse
+
+    p.add_argument("--workers", type=bounded(int, 1, 1024), default=None,
+                   help="local worker processes (default: all cores; 1: serial, in process; with --scheduler "
+                        "local-dask: the cluster's size; ignored with a remote scheduler)")
+    p.add_argument("--scheduler", type=scheduler_address, default=None,
+                   help="run the cells on a Dask cluster: tcp://host:port of a `dask scheduler` (its workers need "
+                        "this gimc_ros version), or local-dask (a LocalCluster on this host); results are identical")
+    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                   help="progress bar on stderr (default: when stderr is a terminal)")
+
+
 def cmd_study(args) -> int:
+    from ..experiments.parallel import Backend, BackendError
     from ..experiments.studies import STUDIES, run
 
     names = list(STUDIES) if args.name == "all" else [args.name]
@@ -160,12 +190,18 @@ def cmd_study(args) -> int:
         print(f"unknown study {args.name!r}; choose from {list(STUDIES)} or 'all'", file=sys.stderr)
         return 2
     out = Path(args.out)
-    run(names, out, Path(args.recording) if args.recording else None)
+    backend = Backend(workers=args.workers, scheduler=args.scheduler, progress=args.progress)
+    t0 = time.monotonic()
+    try:
+        run(names, out, Path(args.recording) if args.recording else None, backend=backend)
+    except BackendError as e:
+        print(f"gimc study: {e}", file=sys.stderr)
+        return 1
     for n in names:
         md = out / f"{n}.md"
         if md.exists():
             print(f"== {n}\n{md.read_text()}")
-    print(f"wrote {out}/")
+    print(f"wrote {out}/ in {time.monotonic() - t0:.1f} s ({backend.describe()})")
     return 0
 
 
@@ -196,7 +232,9 @@ def add_subcommands(sub) -> None:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench_step)
     p = sub.add_parser("study", help="studies beyond the paper: tables and plots")
-    p.add_argument("name", help="scenarios | switching | calibration | faults | sweep | bode | all")
+    p.add_argument("name", help="scenarios | switching | calibration | faults | sweep | sweep_fine | detection | "
+                                "stall | bode | all")
     p.add_argument("--out", default="out/study")
     p.add_argument("--recording", default=None, help="CSV trace of the live service for the calibration study")
+    add_study_backend_options(p)
     p.set_defaults(func=cmd_study)

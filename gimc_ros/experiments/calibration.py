@@ -18,6 +18,10 @@ the artefact (``gimc design`` passes them to :func:`gimc_ros.control.design.save
 Scale: f is a prediction error of the gap in metres (M~ has unit feed-through), and r is its
 2 Hz low-pass, so J_th is a few tens of micrometres. The paper's 4.5e-5 is of the same order,
 but it belongs to its own L and units and the agreement should not be read as more than that.
+
+The runs are independent (each seeded by its own arguments): they are spread over a
+:class:`~.parallel.Backend` (``backend``; default: a process pool on all local cores), with the
+same results as one after the other.
 """
 from __future__ import annotations
 
@@ -26,6 +30,7 @@ import numpy as np
 from ..control.design import GimcDesign
 from ..control.detector import ENERGY_TAU_S, GATE_S
 from ..sim.closedloop import LIVE_JITTER, Scenario, metrics, simulate
+from .parallel import Backend, map_cells
 from .scenarios import SCENARIOS
 
 MARGIN = 1.5
@@ -38,14 +43,15 @@ CALIBRATION = Scenario("calibration", "nominal plant, 1 mm step", 1.2, 0.2, [], 
 LATENCIES_S = tuple(round(0.1e-3 * i, 6) for i in range(10)) + (1e-3,)
 
 
-def nominal_max_abs_r(design: GimcDesign, latencies_s=(0.0,), seeds=SEEDS) -> float:
-    worst = 0.0
-    for lat in latencies_s:
-        for seed in seeds:
-            tr = simulate(design, "GIMC_detector", CALIBRATION, threshold=1.0, latency_s=lat,
-                          seed=seed, detector="residual")
-            worst = max(worst, float(np.max(np.abs(tr.r))))
-    return worst
+def _max_abs_r_run(args) -> float:
+    design, lat, seed = args
+    tr = simulate(design, "GIMC_detector", CALIBRATION, threshold=1.0, latency_s=lat, seed=seed, detector="residual")
+    return float(np.max(np.abs(tr.r)))
+
+
+def nominal_max_abs_r(design: GimcDesign, latencies_s=(0.0,), seeds=SEEDS, backend: Backend | None = None) -> float:
+    peaks = map_cells(_max_abs_r_run, [(design, lat, s) for lat in latencies_s for s in seeds], backend, label="J_th")
+    return max([0.0, *peaks])
 
 
 #: nominal reference profiles for :func:`calibrate_detector`: (name, step_m, step time s, back time s)
@@ -65,30 +71,33 @@ def nominal_detector_run(design: GimcDesign, profile, seed: int, latency_s: floa
                     step_m=step_m if step_m else 1e-3, step_back_s=t_back, **kw)
 
 
+def _detector_peaks_run(args) -> tuple[float, float, float]:
+    """Energy, |r| inside (0 if never gated) and outside the gates of one nominal run, after arming."""
+    design, prof, seed, lat, jitter, arm_after_s = args
+    tr = nominal_detector_run(design, prof, seed, lat, jitter=jitter)
+    w = tr.t_s >= arm_after_s - 1e-12
+    a = np.abs(tr.r)
+    r_in = float(np.max(a[w & tr.gated])) if np.any(w & tr.gated) else 0.0
+    return float(np.max(tr.energy[w])), r_in, float(np.max(a[w & ~tr.gated]))
+
+
 def nominal_detector_peaks(design: GimcDesign, latencies_s=(0.0,), seeds=SEEDS,
-                           profiles=DETECTOR_PROFILES, arm_after_s: float = 0.5, jitter=None) -> dict:
+                           profiles=DETECTOR_PROFILES, arm_after_s: float = 0.5, jitter=None,
+                           backend: Backend | None = None) -> dict:
     """Largest energy statistic, |r| inside and |r| outside the set-point gates, after arming."""
-    e = r_in = r_out = 0.0
-    for lat in latencies_s:
-        for seed in seeds:
-            for prof in profiles:
-                tr = nominal_detector_run(design, prof, seed, lat, jitter=jitter)
-                w = tr.t_s >= arm_after_s - 1e-12
-                a = np.abs(tr.r)
-                e = max(e, float(np.max(tr.energy[w])))
-                if np.any(w & tr.gated):
-                    r_in = max(r_in, float(np.max(a[w & tr.gated])))
-                r_out = max(r_out, float(np.max(a[w & ~tr.gated])))
+    runs = map_cells(_detector_peaks_run, [(design, prof, seed, lat, jitter, arm_after_s) for lat in latencies_s
+                                           for seed in seeds for prof in profiles], backend, label="E_th, J_step")
+    e, r_in, r_out = (max([0.0, *col]) for col in zip(*runs)) if runs else (0.0, 0.0, 0.0)
     return {"max_energy": e, "max_abs_r_in_gate": r_in, "max_abs_r_outside_gate": r_out}
 
 
 def calibrate_detector(design: GimcDesign, budget_s: float, margin: float = MARGIN,
-                       seeds=SEEDS, jitter_seeds=JITTER_SEEDS, jitter=LIVE_JITTER) -> dict:
+                       seeds=SEEDS, jitter_seeds=JITTER_SEEDS, jitter=LIVE_JITTER, backend: Backend | None = None) -> dict:
     """E_th and J_step by (7): ``margin`` x the largest value over the nominal runs at constant
     latencies 0 and ``budget_s`` (``seeds``) and with the live loop's latency jitter
     (:data:`gimc_ros.sim.closedloop.LIVE_JITTER`, ``jitter_seeds``); see the module docstring."""
-    const = nominal_detector_peaks(design, (0.0, budget_s), seeds)
-    jit = nominal_detector_peaks(design, (0.0,), jitter_seeds, jitter=jitter) if jitter else const
+    const = nominal_detector_peaks(design, (0.0, budget_s), seeds, backend=backend)
+    jit = nominal_detector_peaks(design, (0.0,), jitter_seeds, jitter=jitter, backend=backend) if jitter else const
     pk = {k: max(const[k], jit[k]) for k in const}
     return {"energy_threshold": margin * pk["max_energy"], "step_threshold": margin * pk["max_abs_r_in_gate"],
             **pk, "constant_latency_peaks": const, "jitter_peaks": jit, "margin": margin,
@@ -97,8 +106,9 @@ def calibrate_detector(design: GimcDesign, budget_s: float, margin: float = MARG
             "profiles": [p[0] for p in DETECTOR_PROFILES]}
 
 
-def calibrate_threshold(design: GimcDesign, budget_s: float, margin: float = MARGIN) -> dict:
-    base = nominal_max_abs_r(design, (0.0, budget_s))
+def calibrate_threshold(design: GimcDesign, budget_s: float, margin: float = MARGIN,
+                        backend: Backend | None = None) -> dict:
+    base = nominal_max_abs_r(design, (0.0, budget_s), backend=backend)
     return {"threshold": margin * base, "nominal_max_abs_r": base, "margin": margin,
             "latencies_s": [0.0, budget_s], "seeds": list(SEEDS)}
 
@@ -108,27 +118,34 @@ def calibrate_threshold(design: GimcDesign, budget_s: float, margin: float = MAR
 IAE_TOL = 1.05
 
 
-def k0_latency_rows(design: GimcDesign, latencies_s=LATENCIES_S) -> list[dict]:
-    """K0's nominal 1 mm step metrics for each loop latency of the timing model."""
+def _k0_latency_run(args) -> dict:
+    design, lat = args
     nom = SCENARIOS["nominal_step"]
-    rows = []
-    for lat in latencies_s:
-        mk = metrics(simulate(design, "K0", nom, 1.0, latency_s=lat), nom)
-        rows.append({"latency_s": lat, "K0_overshoot_pct": mk["overshoot_pct"],
-                     "K0_settling_time_s": mk["settling_time_s"], "K0_iae": mk["iae"],
-                     "K0_levitated": mk["levitated"]})
-    return rows
+    mk = metrics(simulate(design, "K0", nom, 1.0, latency_s=lat), nom)
+    return {"latency_s": lat, "K0_overshoot_pct": mk["overshoot_pct"], "K0_settling_time_s": mk["settling_time_s"],
+            "K0_iae": mk["iae"], "K0_levitated": mk["levitated"]}
 
 
-def add_stability_rows(design: GimcDesign, rows: list[dict], threshold: float) -> list[dict]:
+def k0_latency_rows(design: GimcDesign, latencies_s=LATENCIES_S, backend: Backend | None = None) -> list[dict]:
+    """K0's nominal 1 mm step metrics for each loop latency of the timing model."""
+    return map_cells(_k0_latency_run, [(design, lat) for lat in latencies_s], backend, label="K0 latency")
+
+
+def _stability_run(args) -> dict:
+    design, threshold, lat = args
+    stab = SCENARIOS["stability"]
+    ms = metrics(simulate(design, "GIMC_detector", stab, threshold, latency_s=lat), stab)
+    return dict(stability_levitated=ms["levitated"], stability_max_abs_deviation_m=ms["max_abs_deviation_m"],
+                stability_switch_times_s=ms["switch_times_s"][:3])
+
+
+def add_stability_rows(design: GimcDesign, rows: list[dict], threshold: float,
+                       backend: Backend | None = None) -> list[dict]:
     """Add, for each latency, whether the stability run (GIMC with detector, 1.5 ms delay at
     0.5 s) ends levitated, its peak deviation and switch time."""
-    stab = SCENARIOS["stability"]
-    for row in rows:
-        ms = metrics(simulate(design, "GIMC_detector", stab, threshold, latency_s=row["latency_s"]), stab)
-        row.update(stability_levitated=ms["levitated"],
-                   stability_max_abs_deviation_m=ms["max_abs_deviation_m"],
-                   stability_switch_times_s=ms["switch_times_s"][:3])
+    runs = map_cells(_stability_run, [(design, threshold, row["latency_s"]) for row in rows], backend, label="stability")
+    for row, extra in zip(rows, runs):
+        row.update(extra)
     return rows
 
 
@@ -146,11 +163,11 @@ def latency_budget(rows: list[dict]) -> float:
     return budget
 
 
-def calibrate(design: GimcDesign) -> dict:
+def calibrate(design: GimcDesign, backend: Backend | None = None) -> dict:
     """Budget from K0's performance, J_th over latencies up to it, then the stability check."""
-    rows = k0_latency_rows(design)
+    rows = k0_latency_rows(design, backend=backend)
     budget = latency_budget(rows)
-    thr = calibrate_threshold(design, budget)
-    add_stability_rows(design, rows, thr["threshold"])
+    thr = calibrate_threshold(design, budget, backend=backend)
+    add_stability_rows(design, rows, thr["threshold"], backend=backend)
     budget = latency_budget(rows)
     return {"latency_budget_s": budget, "threshold": thr, "latency_rows": rows}

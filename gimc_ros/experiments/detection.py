@@ -3,12 +3,11 @@
 evidence-hold window of :meth:`gimc_ros.control.stepper.GimcStepper.hold_evidence`).
 
 ``gimc study detection --out DIR`` and ``gimc study stall --out DIR`` (the fine sweep,
-``gimc study sweep_fine``, is in :mod:`.studies`). Seeded and reproducible; the runs are spread over 2 processes.
+``gimc study sweep_fine``, is in :mod:`.sweep`). Seeded and reproducible; the runs are spread over the
+workers of a :class:`~.parallel.Backend` (all local cores by default) with the same results on any of them.
 """
 from __future__ import annotations
 
-import os
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -17,16 +16,9 @@ from ..control.design import GimcDesign
 from ..control.plant import PERTURBED_DELAY_S, PERTURBED_MASS_KG, STABILITY_DELAY_S, TS_S
 from ..sim.closedloop import LEGACY, Scenario, metrics, simulate
 from .calibration import DETECTOR_PROFILES, nominal_detector_run
+from .parallel import Backend, map_cells
 from .tables import fmt
 from .tables import write_study as _write
-
-WORKERS = min(2, os.cpu_count() or 1)
-
-
-def _pmap(fn, items):
-    with ProcessPoolExecutor(max_workers=WORKERS) as ex:
-        return list(ex.map(fn, items, chunksize=max(1, len(items) // (8 * WORKERS))))
-
 
 # -- calibration of both statistics --------------------------------------------------------------
 CAL_FACTORS = np.logspace(-0.5, 1.0, 31)  #: thresholds as multiples of the one in use
@@ -62,12 +54,20 @@ def _first(mask: np.ndarray) -> float | None:
     return float(i[0] * TS_S) if len(i) else None
 
 
-def detection_study(design: GimcDesign, threshold: float, out: Path | None = None) -> dict:
+def _detection_cell(args):
+    """A nominal run's peaks (``(design, profile, seed)``) or a fault's statistics (``(design, faults)``)."""
+    return _nominal_peaks(args) if len(args) == 3 else _fault_stats(args)
+
+
+def detection_study(design: GimcDesign, threshold: float, out: Path | None = None,
+                    backend: Backend | None = None) -> dict:
     """False-alarm rate over nominal runs (the profiles of the calibration, unseen seeds) and
     detection delay of four faults, against the threshold of each statistic alone."""
     eth = design.energy_threshold
-    peaks = np.array(_pmap(_nominal_peaks, [(design, p, s) for s in CAL_SEEDS for p in DETECTOR_PROFILES]))
-    stats = dict(zip(CAL_FAULTS, _pmap(_fault_stats, [(design, f) for f in CAL_FAULTS.values()])))
+    nominal = [(design, p, s) for s in CAL_SEEDS for p in DETECTOR_PROFILES]
+    runs = map_cells(_detection_cell, nominal + [(design, f) for f in CAL_FAULTS.values()], backend, label="detection")
+    peaks = np.array(runs[:len(nominal)])
+    stats = dict(zip(CAL_FAULTS, runs[len(nominal):]))
     res = {"factors": CAL_FACTORS.tolist(), "J_th": threshold, "E_th": eth, "nominal_runs": len(peaks)}
     for k, (lab, th0) in enumerate((("abs_r", threshold), ("energy", eth))):
         res[lab] = {"false_alarm_rate": [float(np.mean(peaks[:, k] > f * th0)) for f in CAL_FACTORS],
@@ -112,15 +112,6 @@ def _detection_plot(res: dict, out: Path) -> None:
     plt.close(fig)
 
 
-# -- the fine sweep ------------------------------------------------------------------------------
-FINE_DELAYS_S = tuple(round(0.25e-3 * i, 6) for i in range(13))  # 0 .. 3 ms
-FINE_MASSES_KG = tuple(round(0.15 + 0.025 * i, 4) for i in range(15))  # 0.15 .. 0.5 kg
-
-
-FINE_DELAYS_S = tuple(round(0.25e-3 * i, 6) for i in range(13))  #: the fine sweep: 0 .. 3 ms
-FINE_MASSES_KG = tuple(round(0.15 + 0.025 * i, 4) for i in range(15))  #: 0.15 .. 0.5 kg
-
-
 # -- host stalls -------------------------------------------------------------------------------
 STALL_DURATIONS_S = (0.005, 0.01, 0.015, 0.02)
 STALL_TIMES_S = (1.0, 1.337)
@@ -150,7 +141,8 @@ def _stall_run(args) -> dict:
             and not m["oscillating"]}
 
 
-def stall_study(design: GimcDesign, threshold: float, out: Path | None = None) -> dict:
+def stall_study(design: GimcDesign, threshold: float, out: Path | None = None,
+                backend: Backend | None = None) -> dict:
     """False alarms of host stalls (:data:`STALL_DURATIONS_S`, both stall modes, at rest) for the
     |r|-only detector and the combined one per evidence-hold window; detection delay of the
     1.5 ms delay and Table II starting at, right after and 50 ms after a stall."""
@@ -161,7 +153,7 @@ def stall_study(design: GimcDesign, threshold: float, out: Path | None = None) -
     jobs = [(design, threshold, m, d, t0, s, h, None, None) for h in holds for (m, d, t0, s) in nominal]
     fjobs = [(design, threshold, m, d, STALL_TIMES_S[0], 1, h, f, o) for h in HOLD_WINDOWS_S
              for f in STALL_FAULTS for o in STALL_FAULT_OFFSETS for m in ("skip", "backlog") for d in STALL_DURATIONS_S]
-    rn = _pmap(_stall_run, jobs + fjobs)
+    rn = map_cells(_stall_run, jobs + fjobs, backend, label="stall")
     res = {"runs_per_window": len(nominal), "false_alarms": {}, "fault_delay_max_s": {}, "fault_missed": {}}
     for i, lab in enumerate(labels):
         res["false_alarms"][lab] = sum(r["switched"] for r in rn[i * len(nominal):(i + 1) * len(nominal)])

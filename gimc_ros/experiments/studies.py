@@ -2,11 +2,13 @@
 delay x mass survival sweep, and the Bode plots of K0, K and Q (Fig. 5).
 
 ``gimc study NAME --out DIR`` (NAME in :data:`STUDIES` or ``all``) writes ``DIR/NAME.json``,
-``DIR/NAME.md`` (the table) and PNG plots. Everything is seeded and reproducible.
+``DIR/NAME.md`` (the table) and PNG plots. Everything is seeded and reproducible. The runs of
+:data:`PARALLEL_STUDIES` are spread over a :class:`~.parallel.Backend` (``--workers``,
+``--scheduler``: all local cores by default, or a Dask cluster) with the same results on any of
+them (docs/scaling.md); the sweeps are in :mod:`.sweep`.
 """
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -15,8 +17,10 @@ from ..control.design import GimcDesign, load_artefact, load_threshold
 from ..control.plant import PERTURBED_DELAY_S, PERTURBED_MASS_KG, STABILITY_DELAY_S, TS_S
 from ..sim.closedloop import Scenario, metrics, simulate
 from .calibration import MARGIN
-from .detection import FINE_DELAYS_S, FINE_MASSES_KG, detection_study, stall_study
+from .detection import detection_study, stall_study
+from .parallel import Backend, map_cells, session
 from .scenarios import SCENARIOS, run_scenarios
+from .sweep import SWEEP_DELAYS_S, SWEEP_MASSES_KG, fine_sweep_study, sweep_study  # noqa: F401 (API)
 from .tables import fmt, scenario_table, write_study
 
 SETTLE_BAND_M = 20e-6  #: settling band after a fault: 2 % of the 1 mm step
@@ -128,18 +132,29 @@ DETECTION_FAULTS = {
 }
 
 
+def _calibration_cell(args):
+    """One run of the calibration study, |r| only and K0 in the loop: ``(design, seed, None)``
+    a nominal run (its max |r|), ``(design, 1, (name, faults))`` a fault at 0.5 s (|r| over time)."""
+    design, seed, fault = args
+    if fault is None:
+        nom = Scenario("nominal", "", 2.0, 0.2, [], 0.0)
+        return np.max(np.abs(simulate(design, "GIMC_detector", nom, 1.0, seed=seed, detector="residual").r))
+    sc = Scenario(fault[0], "", 2.5, None, fault[1], 0.5)
+    return np.abs(simulate(design, "GIMC_detector", sc, 1.0, seed=seed, detector="residual").r)
+
+
 def calibration_study(design: GimcDesign, threshold: float, out: Path | None = None,
-                      seeds=range(1, 11), recording: Path | None = None) -> dict:
+                      seeds=range(1, 11), recording: Path | None = None, backend: Backend | None = None) -> dict:
     """False-alarm rate (nominal runs with noise and the 1 mm step, share of runs whose |r|
     crosses the threshold) and detection delay (fault at 0.5 s, K0 in the loop) over a range of
     thresholds; J_th by (7) from the offline runs and, if given, from a recording."""
-    nom = Scenario("nominal", "", 2.0, 0.2, [], 0.0)
-    peaks = np.array([np.max(np.abs(simulate(design, "GIMC_detector", nom, 1.0, seed=s, detector="residual").r)) for s in seeds])
+    seeds = list(seeds)
+    runs = map_cells(_calibration_cell, [(design, s, None) for s in seeds]
+                     + [(design, 1, item) for item in DETECTION_FAULTS.items()], backend, label="calibration")
+    peaks = np.array(runs[:len(seeds)])
     far = [float(np.mean(peaks > th)) for th in CAL_THRESHOLDS]
     delays = {}
-    for fname, faults in DETECTION_FAULTS.items():
-        sc = Scenario(fname, "", 2.5, None, faults, 0.5)
-        r = np.abs(simulate(design, "GIMC_detector", sc, 1.0, seed=1, detector="residual").r)
+    for fname, r in zip(DETECTION_FAULTS, runs[len(seeds):]):
         t = np.arange(len(r)) * TS_S
         row = []
         for th in CAL_THRESHOLDS:
@@ -219,22 +234,28 @@ FAULTS = {
 }
 
 
-def fault_study(design: GimcDesign, threshold: float, out: Path | None = None) -> dict:
+FAULT_CONTROLLERS = ("K0", "K", "GIMC_legacy", "GIMC_detector")
+
+
+def _fault_cell(args) -> dict:
+    """One controller against one fault of :data:`FAULTS` (ball at X, fault at 0.5 s)."""
+    design, threshold, fname, faults, c = args
+    sc = Scenario(fname, "", 3.0, None, faults, 0.5, FAULT_CONTROLLERS)
+    m = metrics(simulate(design, c, sc, threshold), sc)
+    # sensor faults move the true gap on purpose: survival = no contact, no oscillation
+    up = not m["contact_events"]
+    after = [t for t in m["switch_times_s"] if t >= 0.5]  # a switch before the fault is a false alarm
+    return {"survives": up and not m["oscillating"], "levitated": up,
+            "oscillating": m["oscillating"], "max_abs_deviation_m": m["max_abs_deviation_m"],
+            "detected": bool(after), "false_alarm": len(after) < len(m["switch_times_s"]),
+            "switch_s": after[0] if after else None}
+
+
+def fault_study(design: GimcDesign, threshold: float, out: Path | None = None, backend: Backend | None = None) -> dict:
     """Which faults GIMC detects and survives, against K0 and K (ball at X, fault at 0.5 s)."""
-    res = {}
-    for fname, faults in FAULTS.items():
-        sc = Scenario(fname, "", 3.0, None, faults, 0.5, ("K0", "K", "GIMC_legacy", "GIMC_detector"))
-        row = {}
-        for c in sc.controllers:
-            m = metrics(simulate(design, c, sc, threshold), sc)
-            # sensor faults move the true gap on purpose: survival = no contact, no oscillation
-            up = not m["contact_events"]
-            after = [t for t in m["switch_times_s"] if t >= 0.5]  # a switch before the fault is a false alarm
-            row[c] = {"survives": up and not m["oscillating"], "levitated": up,
-                      "oscillating": m["oscillating"], "max_abs_deviation_m": m["max_abs_deviation_m"],
-                      "detected": bool(after), "false_alarm": len(after) < len(m["switch_times_s"]),
-                      "switch_s": after[0] if after else None}
-        res[fname] = row
+    rows = iter(map_cells(_fault_cell, [(design, threshold, f, faults, c) for f, faults in FAULTS.items()
+                                        for c in FAULT_CONTROLLERS], backend, label="faults"))
+    res = {f: {c: next(rows) for c in FAULT_CONTROLLERS} for f in FAULTS}
     if out is not None:
         lines = ["| fault (at 0.5 s) | K0 | K | GIMC detects | GIMC survives | GIMC switch (s) | |r| only: detects "
                  "/ survives / switch (s) | peak dev K0 / K / |r| only / GIMC (mm) |", "|---|---|---|---|---|---|---|---|"]
@@ -252,66 +273,6 @@ def fault_study(design: GimcDesign, threshold: float, out: Path | None = None) -
                      "from a set-point change, so |r| cannot see it; the combined detector's energy sees "
                      "the jump of the measurement at the fault instant (GIMC_legacy: |r| only, latched).")
         _write(out, "faults", res, lines)
-    return res
-
-
-# -- delay x mass sweep (issue 5) --------------------------------------------------------------
-SWEEP_DELAYS_S = tuple(round(0.25e-3 * i, 6) for i in range(13))  # 0 .. 3 ms
-SWEEP_MASSES_KG = (0.15, 0.2, 0.25, 0.3, 0.357, 0.4, 0.45)
-
-
-def _sweep_cell(args) -> list[bool]:
-    design, threshold, ctrls, m, d = args
-    sc = Scenario("sweep", "", 3.0, None, [(0.5, "mass_kg", m), (0.5, "delay_s", d)], 0.5, ctrls)
-    out = []
-    for c in ctrls:
-        mm = metrics(simulate(design, c, sc, threshold), sc)
-        out.append(mm["levitated"] and not mm["oscillating"])
-    return out
-
-
-def sweep_study(design: GimcDesign, threshold: float, out: Path | None = None,
-                delays_s=SWEEP_DELAYS_S, masses_kg=SWEEP_MASSES_KG, name: str = "sweep") -> dict:
-    """Survive (ball levitated, oscillation decayed) / fail for K0, K and GIMC with detector
-    over delay x mass, both applied at 0.5 s to a ball levitating at X, 3 s runs (GIMC_legacy:
-    the |r|-only detector before issue 12)."""
-    ctrls = ("K0", "K", "GIMC_legacy", "GIMC_detector")
-    from concurrent.futures import ProcessPoolExecutor
-
-    cells = [(design, threshold, ctrls, m, d) for m in masses_kg for d in delays_s]
-    with ProcessPoolExecutor(max_workers=min(2, os.cpu_count() or 1)) as ex:  # 2 cores: ~2x
-        flat = list(ex.map(_sweep_cell, cells, chunksize=4))
-    grid = {c: np.array([f[k] for f in flat], dtype=bool).reshape(len(masses_kg), len(delays_s))
-            for k, c in enumerate(ctrls)}
-    res = {"delays_s": list(delays_s), "masses_kg": list(masses_kg),
-           "survives": {c: g.tolist() for c, g in grid.items()},
-           "gimc_survives_where_k_survives": bool(np.all(grid["GIMC_detector"] | ~grid["K"])),
-           "legacy_survives_where_k_survives": bool(np.all(grid["GIMC_legacy"] | ~grid["K"]))}
-    if out is not None:
-        import matplotlib.pyplot as plt
-
-        fig, ax = plt.subplots(1, len(ctrls), figsize=(17, 4), sharey=True)
-        for a, c in zip(ax, ctrls):
-            a.imshow(grid[c], origin="lower", cmap="RdYlGn", vmin=0, vmax=1, aspect="auto",
-                     extent=(delays_s[0] * 1e3 - 0.125, delays_s[-1] * 1e3 + 0.125, -0.5, len(masses_kg) - 0.5))
-            a.set_title(f"{c}: green = survives")
-            a.set_xlabel("delay (ms)")
-            a.set_yticks(range(len(masses_kg)), [f"{m:g}" for m in masses_kg])
-        ax[0].set_ylabel("mass (kg)")
-        fig.tight_layout()
-        fig.savefig(out / f"{name}.png", dpi=110)
-        plt.close(fig)
-        lines = []
-        for c in ctrls:
-            lines += [f"**{c}** (S = survives, x = fails)", "",
-                      "| mass \\ delay (ms) | " + " | ".join(f"{d * 1e3:g}" for d in delays_s) + " |",
-                      "|---|" + "---|" * len(delays_s)]
-            for i, m in enumerate(masses_kg):
-                lines.append(f"| {m:g} | " + " | ".join("S" if v else "x" for v in grid[c][i]) + " |")
-            lines.append("")
-        lines.append(f"GIMC survives wherever K survives: {res['gimc_survives_where_k_survives']} "
-                     f"(|r| only: {res['legacy_survives_where_k_survives']})")
-        _write(out, name, res, lines)
     return res
 
 
@@ -356,11 +317,6 @@ def scenario_study(design: GimcDesign, threshold: float, out: Path | None = None
     return res
 
 
-def fine_sweep_study(design: GimcDesign, threshold: float, out: Path | None = None) -> dict:
-    """The sweep on the finer grid of issue 12: 0-3 ms step 0.25 x 0.15-0.5 kg step 0.025 (195 cells)."""
-    return sweep_study(design, threshold, out, FINE_DELAYS_S, FINE_MASSES_KG, name="sweep_fine")
-
-
 STUDIES = {"scenarios": scenario_study, "switching": switching_study, "calibration": calibration_study, "faults": fault_study,
            "sweep": sweep_study, "bode": bode_study, "detection": detection_study, "sweep_fine": fine_sweep_study,
            "stall": stall_study}
@@ -369,11 +325,21 @@ STUDIES = {"scenarios": scenario_study, "switching": switching_study, "calibrati
 _write = write_study
 
 
-def run(names, out: Path, recording: Path | None = None) -> dict:
+#: the studies whose runs are spread over a :class:`~.parallel.Backend` (the others run a few
+#: simulations in process)
+PARALLEL_STUDIES = ("calibration", "faults", "sweep", "sweep_fine", "detection", "stall")
+
+
+def run(names, out: Path, recording: Path | None = None, backend: Backend | None = None) -> dict:
+    """Run the studies ``names`` into ``out``; ``backend``: where their cells run (default: a
+    process pool on all local cores; the results do not depend on it)."""
     out.mkdir(parents=True, exist_ok=True)
     design, thr = GimcDesign.build(), load_threshold()
     results = {}
-    for n in names:
-        kw = {"recording": recording} if n == "calibration" and recording else {}
-        results[n] = STUDIES[n](design, thr, out, **kw)
+    with session(backend) as be:  # 'local-dask': one LocalCluster for all the studies
+        for n in names:
+            kw = {"recording": recording} if n == "calibration" and recording else {}
+            if n in PARALLEL_STUDIES:
+                kw["backend"] = be
+            results[n] = STUDIES[n](design, thr, out, **kw)
     return results
