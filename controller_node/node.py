@@ -40,8 +40,11 @@ from gimc_ros.ros.process import RunProbe, init_rclpy, node_log, parse_node_args
 from gimc_ros.ros.qos import DIAG_QOS, EVENTS_QOS, LOOP_READER_QOS, SENSOR_QOS, STATE_QOS
 from gimc_ros.ros.specs import controller_specs
 from gimc_ros.sim.realtime import tune_thread_for_latency
+from gimc_ros.sim.schedule import NEVER
+from gimc_ros.sim.trace import CONTROLLER_COLUMNS, SampleTrace
 
 from .lifecycle import ControllerLifecycle
+from .scenario import ControllerScenario
 from .status import ControllerStatus
 
 TS_NS = int(round(TS_S * 1e9))
@@ -56,11 +59,12 @@ NS = 1_000_000_000
 PROBE_CAPACITY = 600_000  #: --stats-out: 10 min at 1 kHz, preallocated
 
 
-class ControllerNode(ControllerLifecycle, ControllerStatus, ValidatedLifecycleNode):
-    def __init__(self, design: GimcDesign | None = None, probe: bool = False, **kw):
+class ControllerNode(ControllerLifecycle, ControllerScenario, ControllerStatus, ValidatedLifecycleNode):
+    def __init__(self, design: GimcDesign | None = None, probe: bool = False, trace_out: str | None = None, **kw):
         super().__init__("controller", **kw)
         self._declare_specs(controller_specs(load_threshold()))
         v = {n: self.get_parameter(n).value for n in self._specs}
+        self._ref_events = self._load_scenario(v["scenario_file"])
         if not v["stale_after_s"] < v["lost_peer_timeout_s"]:
             raise ValueError(f"stale_after_s = {v['stale_after_s']!r} must be below "
                              f"lost_peer_timeout_s = {v['lost_peer_timeout_s']!r}")
@@ -76,6 +80,8 @@ class ControllerNode(ControllerLifecycle, ControllerStatus, ValidatedLifecycleNo
         #: monitoring publish calls
         self.probe = {n: RunProbe(PROBE_CAPACITY) for n in ("stamp", "rx", "unpack", "step", "pub", "mon")} if probe else {}
         self._stamp_base = 0  # --stats-out: stamps are stored relative to the first one (float64)
+        self.trace_out = trace_out
+        self.trace = SampleTrace(CONTROLLER_COLUMNS, PROBE_CAPACITY) if trace_out else None
         self.outbox = Outbox()
         self._init_state()
         self._cmd_buf = JointStatePacker("coil")
@@ -118,12 +124,16 @@ class ControllerNode(ControllerLifecycle, ControllerStatus, ValidatedLifecycleNo
         self._last_rx_mono = 0
         self.plant_lockstep = False
         self._plant_stall_n = 0  # set by the executor on a plant 'stall' event, taken by the loop
+        self._ref_stamps = []  # the scenario's reference events: (stamp_ns, value), once sample 0 is known
+        self._ref_i = 0
+        self._ref_next = NEVER  # stamp of the next one
+        self._stamp_shift_ns = 0  # the plant's stall skips so far: stamps moved on, samples did not
         self.late_samples = 0  # measurements that started an evidence hold
 
     # ---------------------------------------------------------------- executor side
     def _post_set(self, params) -> None:
         st = self.stepper
-        if st is None:  # unconfigured: configure reads the parameters
+        if st is None or self._reflecting:  # unconfigured: configure reads them; reflected: in force
             return
         for p in params:
             n, v = p.name, p.value
@@ -156,9 +166,13 @@ class ControllerNode(ControllerLifecycle, ControllerStatus, ValidatedLifecycleNo
         # measurements is the machine's, not the wall clock's, so silence is not a lost peer
         if '"start"' in msg.data:
             self.plant_lockstep = '"lockstep"' in msg.data
+            if self._ref_events:
+                self._schedule_reference(msg.data)
         elif '"stall"' in msg.data:  # the plant's own process stalled: the next samples are suspect
             try:
-                self._plant_stall_n = max(1, int(round(json.loads(msg.data)["skipped_s"] / TS_S)))
+                skipped_s = float(json.loads(msg.data)["skipped_s"])
+                self._plant_stall_n = max(1, int(round(skipped_s / TS_S)))
+                self._stamp_shift_ns += int(round(skipped_s * 1e9))
             except (ValueError, KeyError, TypeError):
                 self._plant_stall_n = 1
 
@@ -169,7 +183,13 @@ class ControllerNode(ControllerLifecycle, ControllerStatus, ValidatedLifecycleNo
 
     def _drain_outbox(self) -> None:
         """Log the hot path's transitions; each also gets a /diagnostics status at once."""
-        self.outbox.drain(self.get_logger(), lambda e: self._publish_diagnostics(event=True))
+        self.outbox.drain(self.get_logger(), self._on_transition)
+
+    def _on_transition(self, e: dict) -> None:
+        if e.get("kind") == "reference":
+            self._reflect_reference(e["value"])
+        else:
+            self._publish_diagnostics(event=True)
 
     def _sync_active(self) -> None:
         """Once per sample (a few comparisons): publish active_controller when it changes."""
@@ -247,6 +267,8 @@ class ControllerNode(ControllerLifecycle, ControllerStatus, ValidatedLifecycleNo
         late = self._lateness(sns, t_rx)
         if late:
             self.stepper.hold_evidence(late)  # a late loop is not evidence of a plant fault
+        if sns - self._stamp_shift_ns >= self._ref_next:  # the schedule in sample-0 stamps
+            self._reference_due(sns - self._stamp_shift_ns)
         pu = time.perf_counter_ns()
         res = self.stepper.step(gap, self.reference_m)
         p1 = time.perf_counter_ns()
@@ -256,6 +278,8 @@ class ControllerNode(ControllerLifecycle, ControllerStatus, ValidatedLifecycleNo
         self.pub_f.publish(self._f_buf.pack(res.residual_f))
         self.pub_sw.publish(self._sw_buf.pack(res.switch_on))
         p3 = time.perf_counter_ns()
+        if self.trace is not None:
+            self.trace.put(0, sns, res.residual_r, res.residual_f, float(res.switch_on), res.current_A)
         if res.switch_on != self._switch_on:
             self._switched(res, sns)
         self._sync_active()
@@ -329,13 +353,15 @@ class ControllerNode(ControllerLifecycle, ControllerStatus, ValidatedLifecycleNo
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(timeout=2.0)
+        if self.trace is not None:
+            self.trace.write(self.trace_out)
 
 def main(argv=None) -> int:
     sys.setswitchinterval(1e-4)  # the executor thread, when it has work, yields the GIL fast
     argv, ours = parse_node_args(argv, "controller_node", "GIMC controller node (one step per sample)")
     stop = init_rclpy(argv)
     try:
-        node = ControllerNode(probe=ours.stats_out is not None)
+        node = ControllerNode(probe=ours.stats_out is not None, trace_out=ours.trace_out)
     except Exception as e:  # noqa: BLE001 - bad parameter file etc.
         print(f"controller_node: {e}", flush=True)
         rclpy.shutdown()

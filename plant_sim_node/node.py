@@ -13,7 +13,9 @@ changes are queued and applied by the loop at a sample boundary.
 
 ``timing: lockstep``: sample k+1 only once the command for sample k arrived (or
 ``lockstep_timeout_s``, counted), applied with ``lockstep_latency_s``; stamps are the scheduled
-instants t0 + k Ts. Both modes hold sample 0 until the controller is matched both ways.
+instants t0 + k Ts. Both modes hold sample 0 until the controller is matched both ways and
+answers (:mod:`plant_sim_node.startup`), so a run starts the same way however long the
+controller takes to activate.
 """
 from __future__ import annotations
 
@@ -31,28 +33,35 @@ from std_srvs.srv import Trigger
 
 from gimc_ros.control.plant import NOMINAL, TS_S
 from gimc_ros.ros.cdr import RangePacker, StatePacker, unpack_command
-from gimc_ros.ros.diagnostics import Ring, diagnostic_array, rate_hz
+from gimc_ros.ros.diagnostics import Ring
 from gimc_ros.ros.hotpath import HotReader, HotWriter
 from gimc_ros.ros.outbox import Outbox
 from gimc_ros.ros.params import ValidatedNode
 from gimc_ros.ros.process import RunProbe, init_rclpy, node_log, parse_node_args, raise_dds_threads, serve
 from gimc_ros.ros.qos import DIAG_QOS, EVENTS_QOS, LOOP_READER_QOS, SENSOR_QOS
 from gimc_ros.ros.specs import plant_specs
-from gimc_ros.sim.realtime import DeadlineSleeper, percentiles_us, tune_thread_for_latency
+from gimc_ros.sim.realtime import DeadlineSleeper, tune_thread_for_latency
 from gimc_ros.sim.simulator import MaglevSimulator, SimConfig
 from gimc_ros.sim.ticks import TickSchedule
+from gimc_ros.sim.trace import PLANT_COLUMNS, SampleTrace
+
+from .scenario import PlantScenario
+from .startup import PlantStartup
+from .status import PlantStatus
 
 TS_NS = int(round(TS_S * 1e9))
 RING = 4096  #: samples of history kept for answered flags and latency statistics
 RUNTIME = ("mass_kg", "delay_s", "noise_std_m", "force_disturbance_N", "sensor_gain", "sensor_bias_m",
            "coil_gain")
 NS = 1_000_000_000
+START_LEAD_S = 0.1  #: lockstep: the start event precedes sample 0 by this much
 
 
-class PlantSimNode(ValidatedNode):
-    def __init__(self, duration_s: float | None = None, probe: bool = False, **kw):
+class PlantSimNode(PlantStartup, PlantScenario, PlantStatus, ValidatedNode):
+    def __init__(self, duration_s: float | None = None, probe: bool = False, trace_out: str | None = None, **kw):
         super().__init__("plant_sim", **kw)
         self._declare_specs(plant_specs())
+        self.schedule = self._load_scenario()
         v = {n: self.get_parameter(n).value for n in self._specs}
         self.v = v
         self.period_ns = int(round(1e9 / v["rate_hz"]))
@@ -65,6 +74,9 @@ class PlantSimNode(ValidatedNode):
         self.sim.mass_kg = v["mass_kg"]
         self.ticks = TickSchedule(self.period_ns)
         self._init_probes(probe)
+        self.trace_out = trace_out
+        cap = self.n_samples if self.n_samples is not None else 600 * NS // self.period_ns
+        self.trace = SampleTrace(PLANT_COLUMNS, cap) if trace_out else None
         self._pending = collections.deque()  # (name, value): parameter changes for the loop
         self._reset_requested = False
         self._stop = threading.Event()
@@ -113,12 +125,16 @@ class PlantSimNode(ValidatedNode):
         self._wall_minus_mono = 0
         self._ev_i = 0
         self._started = False
+        self._warm_answers = 0  # answers before sample 0 (real-time warm-up)
+        self.warmup_published = 0  # gap messages of the warm-up (before sample 0)
         self._state_due = False
         self._state_every = self.v["true_state_every"]
         self._sent_ns = 0
 
     # ---------------------------------------------------------------- executor side
     def _post_set(self, params) -> None:
+        if self._reflecting:  # the loop applied it already, at its sample
+            return
         for p in params:
             if p.name in RUNTIME:
                 self._pending.append((p.name, float(p.value)))
@@ -133,22 +149,10 @@ class PlantSimNode(ValidatedNode):
 
     def _event(self, d: dict) -> None:
         self.pub_events.publish(String(data=json.dumps(d)))
+        if d.get("kind") == "scenario":
+            self._reflect(d["name"], d["value"])
 
     # ---------------------------------------------------------------- the 1 kHz loop
-    def _wait_for_peers(self) -> None:
-        """Matched endpoints on both sides, not names in the graph (on a loaded machine the graph
-        showed the controller ~1.6 s before its commands arrived)."""
-        t_log = time.monotonic()
-        while not self._stop.is_set():
-            if (self.pub_gap.get_subscription_count() >= self.v["wait_for_subscribers"]
-                    and self.sub_cmd.get_publisher_count() > 0):
-                time.sleep(0.3)  # let discovery of the return path settle both ways
-                return
-            if time.monotonic() - t_log > 5.0:
-                self.outbox.post("info", "waiting for a controller (gap subscriber, coil_current publisher)")
-                t_log = time.monotonic()
-            time.sleep(0.02)
-
     def _loop(self) -> None:
         try:
             self._run()
@@ -164,13 +168,23 @@ class PlantSimNode(ValidatedNode):
         raise_dds_threads(rt, node_log(self))
         if self.v["wait_for_controller"]:
             self._wait_for_peers()
-        t0 = time.monotonic_ns() + 5 * self.period_ns
+        # the start event goes out before sample 0 (published here, not through the outbox): the
+        # controller learns the timing and sample 0's stamp before the first measurement (lockstep
+        # waits START_LEAD_S for it; its stamps then run ahead of the wall clock)
         self._wall_minus_mono = time.time_ns() - time.monotonic_ns()
-        self.ticks.start(t0)
+        if self.lockstep:
+            t0 = time.monotonic_ns() + int(START_LEAD_S * NS)
+        else:
+            t0 = time.monotonic_ns() + 5 * self.period_ns
+            if self.v["wait_for_controller"]:
+                t0 = self._warm_up(t0)
         self._t0_wall = t0 + self._wall_minus_mono
+        self._event({"kind": "start", "t_s": 0.0, "stamp0_ns": self._t0_wall, "timing": self.timing})
+        self.outbox.post("info", "plant_sim: sample 0, simulation running")
+        if self.lockstep:
+            time.sleep(START_LEAD_S)
+        self.ticks.start(t0)
         self._started = True
-        self.outbox.post("info", "plant_sim: sample 0, simulation running",
-                         {"kind": "start", "t_s": 0.0, "stamp0_ns": self._t0_wall, "timing": self.timing})
         sleeper = DeadlineSleeper()
         while not self._stop.is_set():
             k = self.ticks.k
@@ -183,7 +197,13 @@ class PlantSimNode(ValidatedNode):
                 self._record_lateness(k, self.ticks.spin_to_deadline())
             self._publish(k, gap)
             if self.lockstep:
-                self._await_command(k, time.monotonic_ns() + int(self.v["lockstep_timeout_s"] * 1e9))
+                timeout_ns = int(self.v["lockstep_timeout_s"] * 1e9)
+                self._await_command(k, time.monotonic_ns() + timeout_ns)
+                while k == 0 and not self._flags[0] and not self._stop.is_set():
+                    # sample 0 is held until answered (the controller may not be active yet):
+                    # sent again, the same bytes, so every run starts the same way
+                    self.pub_gap.publish(self._gap_buf.buf)
+                    self._await_command(0, time.monotonic_ns() + min(timeout_ns, 50_000_000))
                 if not self._flags[k % RING] and not self._stop.is_set():
                     self.timeouts += 1
                 self._publish_state()
@@ -211,6 +231,11 @@ class PlantSimNode(ValidatedNode):
         sim = self.sim
         if k > 0:
             sim.advance()
+        if k >= self.schedule.next_k:  # the scenario file's events of this sample (rare)
+            for name, value in self.schedule.pop_due(k):
+                self._pending.append((name, value))
+                self.outbox.post("info", f"scenario: {name} := {value!r} at sample {k}",
+                                 {"kind": "scenario", "name": name, "value": value, "sample": k})
         while self._pending:
             name, value = self._pending.popleft()
             old = getattr(sim, name)
@@ -245,7 +270,11 @@ class PlantSimNode(ValidatedNode):
 
     def _publish(self, k: int, gap: float) -> None:
         """Once per sample: gap (and true_state every N) as serialised CDR; nothing allocated."""
-        s, ns = divmod(self._t0_wall + k * self.period_ns, NS)
+        stamp = self._t0_wall + k * self.period_ns
+        s, ns = divmod(stamp, NS)
+        if self.trace is not None:
+            sim = self.sim
+            self.trace.put(k, stamp, gap, sim.gap_m, sim.current_A)
         p0 = time.monotonic_ns()
         self.pub_gap.publish(self._gap_buf.pack(s, ns, gap))
         p1 = time.monotonic_ns()
@@ -287,13 +316,16 @@ class PlantSimNode(ValidatedNode):
     def _apply_command(self, b: bytes, now: int) -> None:
         """Once per command: queue it in the simulator at its arrival offset within the sample."""
         sec, nsec, current = unpack_command(b)
-        if not self._started or current != current:  # before sample 0, or no effort (NaN)
+        if not self._started or current != current:  # before sample 0 (a warm-up answer), or no effort (NaN)
+            self._warm_answers += current == current
             return
         self.commands += 1
         P = self.period_ns
         t0 = self.ticks.t0_ns
         j = (sec * NS + nsec - self._t0_wall + P // 2) // P
         k = self._k
+        if j < 0:  # a late answer to the warm-up: never applied
+            return
         if not (0 <= k - j < RING):
             # answers no recent sample (e.g. the controller's coil-off on a lost peer): in real
             # time the coil driver applies it like any command; lockstep ignores it
@@ -327,52 +359,8 @@ class PlantSimNode(ValidatedNode):
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(timeout=2.0)
-
-    # ---------------------------------------------------------------- diagnostics
-    def probes(self) -> dict:
-        """The whole run's probes, for ``--stats-out`` (gimc bench)."""
-        n = self._k + 1
-        out = {"published": self.published, "scheduled": n, "stall_skipped_samples": self.ticks.skipped_ns // self.period_ns,
-               "published_true_state": -(-self.published // self.v["true_state_every"]),
-               "gap_m": self.sim.gap_m, "contact": self.sim.contact, "period_ns": self.period_ns,
-               "timing": self.timing, "stamp0_ns": self._t0_wall - self.ticks.skipped_ns}
-        for name, key in (("slot", "slot"), ("late", "tick_lateness_ns"), ("lat", "latency_ns"), ("pub", "gap_publish_ns"),
-                          ("rtt", "publish_to_command_ns"), ("apply", "command_apply_ns")):
-            out[key] = self.probe[name].a[:n].tolist() if name in self.probe else []
-        return out
-
-    def stats(self) -> dict:
-        """Snapshot for /diagnostics (executor thread; copies, never blocks the loop)."""
-        sim = self.sim
-        d = {"published": self.published, "commands": self.commands, "answered": self.answered,
-             "unmatched": self.unmatched, "timeouts": self.timeouts, "late_ticks": self.late_ticks,
-             "stall_skips": self.ticks.skips, "stall_skipped_ms": self.ticks.skipped_ns * 1e-6,
-             "max_tick_lateness_us": self.max_lateness_ns * 1e-3, "max_tick_lateness_sample": self.max_lateness_k,
-             "t_sim_s": sim.t_s, "gap_m": sim.gap_m, "contact": sim.contact or "none",
-             "saturated_commands": sim.saturated_commands, "timing": self.timing, "mass_kg": sim.mass_kg,
-             "delay_s": sim.delay_s}
-        late = percentiles_us(self._late.latest(1000))
-        lat = percentiles_us(self._lat.since_last())
-        d.update({"tick_lateness_p50_us": late["p50"], "tick_lateness_p99_us": late["p99"],
-                  "latency_p50_us": lat["p50"], "latency_p99_us": lat["p99"], "latency_max_us": lat["max"]})
-        return d
-
-    def _publish_diagnostics(self) -> None:
-        now = time.monotonic_ns()
-        d = self.stats()
-        t_prev, pub_prev, ans_prev = self._last_diag
-        d["rate_hz"] = rate_hz(d["published"] - pub_prev, now - t_prev)
-        d["answer_rate_hz"] = rate_hz(d["answered"] - ans_prev, now - t_prev)
-        self._last_diag = (now, d["published"], d["answered"])
-        if not self._thread.is_alive() and not self._stop.is_set():
-            level, msg = "ERROR", "plant loop thread died (see the log)"
-        elif d["contact"] != "none":
-            level, msg = "WARN", f"ball on a stop ({d['contact']})"
-        elif d["timeouts"] or d["late_ticks"]:
-            level, msg = "OK", "running (some late ticks / timeouts)"
-        else:
-            level, msg = "OK", "running"
-        self.pub_diag.publish(diagnostic_array(self, "plant loop", "gimc_ros/plant_sim", level, msg, d))
+        if self.trace is not None:
+            self.trace.write(self.trace_out)
 
 
 def main(argv=None) -> int:
@@ -380,7 +368,7 @@ def main(argv=None) -> int:
     argv, ours = parse_node_args(argv, "plant_sim_node", "maglev simulator node (1 kHz)")
     stop = init_rclpy(argv)
     try:
-        node = PlantSimNode(duration_s=ours.duration, probe=ours.stats_out is not None)
+        node = PlantSimNode(duration_s=ours.duration, probe=ours.stats_out is not None, trace_out=ours.trace_out)
     except Exception as e:  # noqa: BLE001 - bad parameter file etc.
         print(f"plant_sim_node: {e}", flush=True)
         rclpy.shutdown()

@@ -28,6 +28,16 @@ _used: set[int] = set()
 
 @pytest.fixture
 def ros_domain():
+    yield from _reserve_domain()
+
+
+@pytest.fixture(scope="module")
+def module_ros_domain():
+    """One domain for a module's shared node session (module-scoped fixtures)."""
+    yield from _reserve_domain()
+
+
+def _reserve_domain():
     LOCK_DIR.mkdir(exist_ok=True)
     n = len(DOMAINS)
     start = (os.getpid() * 7) % n

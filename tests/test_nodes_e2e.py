@@ -399,21 +399,9 @@ def test_cli_param_get_set_and_refusal_exit_codes(nodes, ros_domain):
     assert r.returncode == 0 and r.stdout.count("range=") == 3, r.stdout + r.stderr
 
 
-def test_cli_demo_lockstep_switches_and_writes_outputs(ros_domain, tmp_path):
-    out = tmp_path / "demo"
-    r = _cli(["demo", "--domain", str(ros_domain), "--out", str(out), "--duration", "2.0",
-              "--timing", "lockstep", "--rt-priority", "0"], ros_domain, 150)
-    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-    assert "SWITCH -> active controller K" in r.stdout
-    m = json.loads((out / "metrics.json").read_text())
-    assert m["levitated"] is True
-    assert m["switch_times_s"] and m["switch_times_s"][0] >= m["fault_time_s"]
-    assert (out / "demo.png").stat().st_size > 10_000
-    assert m["node_exit_codes"] == [0, 0]
-
-
 def test_controller_lifecycle_through_the_standard_services(nodes, probe):
-    """autostart:=false: unconfigured and silent; configure -> inactive (still silent); activate
+    """autostart:=false: unconfigured and silent; configure -> inactive (still silent: the plant waits
+    in its warm-up, sample 0 not yet taken); activate
     -> commands flow and the plant's ball is held; deactivate -> a coil-off command, 'SAFE', no
     more commands; a transition that is not allowed from a state is refused."""
     from lifecycle_msgs.msg import Transition
@@ -433,10 +421,11 @@ def test_controller_lifecycle_through_the_standard_services(nodes, probe):
     assert state() == "unconfigured"
     assert not change(Transition.TRANSITION_ACTIVATE)  # not from unconfigured
     assert change(Transition.TRANSITION_CONFIGURE) and state() == "inactive"
-    probe.wait_sim(0.5, timeout=60, procs=nodes)
-    time.sleep(0.3)
+    time.sleep(1.5)  # an inactive controller answers nothing: the plant stays in its warm-up
     assert not cmds, f"{len(cmds)} commands while not active"
+    assert not probe.t_sim > 0.0, f"the plant ran to t = {probe.t_sim} s without an answering controller"
     assert change(Transition.TRANSITION_ACTIVATE) and state() == "active"
+    probe.wait_sim(0.5, timeout=60, procs=nodes)  # now sample 0 and on
     assert probe.s.wait_for(lambda: len(cmds) > 500, 20.0), f"only {len(cmds)} commands when active"
     n_active = len(cmds)
     assert change(Transition.TRANSITION_DEACTIVATE) and state() == "inactive"

@@ -152,8 +152,14 @@ def test_bad_measurements_are_held_counted_and_reported(nodes, probe):
 
     nodes.start("controller")
     cmds = {}  # sample index (from the echoed stamp) -> command
-    probe.s.subscribe("coil_current", lambda m: cmds.__setitem__(m.header.stamp.nanosec // 1_000_000, m.effort[0])
-                      if m.header.stamp.sec == 1000 else None)
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+
+    # a deep best-effort reader: the test's Python executor, not the DDS, must not drop answers
+    # when the machine is busy (the topic table's depth 1 lost some in a loaded run)
+    probe.s.node.create_subscription(
+        JointState, "coil_current", lambda m: cmds.__setitem__(m.header.stamp.nanosec // 1_000_000, m.effort[0])
+        if m.header.stamp.sec == 1000 else None, QoSProfile(depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT))
     levels = []
     probe.s.node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: levels.extend(
         (int.from_bytes(st.level, "little") if isinstance(st.level, bytes) else st.level, st.message)

@@ -44,7 +44,7 @@ BASE = "version: 1\nname: case\nduration_s: 1.0\n"
 
 
 def test_shipped_files_are_the_old_scenarios():
-    assert list(SCENARIOS) == list(OLD)
+    assert list(SCENARIOS) == list(OLD) + ["demo"]  # the paper's three, then what gimc demo runs
     for n, old in OLD.items():
         new = SCENARIOS[n]
         assert (new.name, new.description, new.duration_s, new.window_start_s, tuple(new.controllers)) == (
@@ -76,7 +76,8 @@ def test_gimc_sim_all_metrics_identical_to_the_old_scenarios(tmp_path):
     d, thr = GimcDesign.build(), load_threshold()
     before = {n: {c: metrics(simulate(d, c, s, thr), s) for c in s.controllers} for n, s in OLD.items()}
     assert main(["sim", "--scenario", "all", "--out", str(tmp_path)]) == 0
-    assert json.loads((tmp_path / "metrics.json").read_text()) == json.loads(json.dumps(before))
+    got = json.loads((tmp_path / "metrics.json").read_text())
+    assert {n: got[n] for n in OLD} == json.loads(json.dumps(before))
     for n in OLD:
         assert (tmp_path / f"{n}.png").is_file()
 

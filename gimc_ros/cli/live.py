@@ -11,7 +11,7 @@ from ..ros.session import RosSession, diag_values
 class Live:
     """Latest values of the project's topics, for monitor and demo."""
 
-    def __init__(self, s: RosSession, record: bool = False, fast_extras: bool = True):
+    def __init__(self, s: RosSession, record: bool = False, fast_extras: bool = True, count_gap: bool = False):
         self.gap = math.nan
         self.t_plant = math.nan
         self.true_gap = math.nan
@@ -27,12 +27,15 @@ class Live:
         self.rec_state = []  # (t_sim, gap, current)
         self.rec_r = []  # (t_wall, r)
         self.stamp0_ns = None
+        self.gaps_seen = 0
         self._lock = threading.Lock()
         s.subscribe("true_state", self._state)
         s.subscribe("residual", self._r)
         s.subscribe("active_controller", self._active)
         s.subscribe("events", self._event)
         s.subscribe("/diagnostics", self._diag)
+        if count_gap:  # serialised, not converted: a counter (and a gap subscriber the plant can wait for)
+            s.subscribe("gap", self._gap, raw=True)
         if fast_extras:  # two more 1 kHz streams: the monitor shows them, the demo does not
             s.subscribe("switch_state", self._switch)
             s.subscribe("coil_current", self._cmd)
@@ -45,6 +48,9 @@ class Live:
         self.true_gap, self.current = m.position[0], m.effort[0]
         if self.record:
             self.rec_state.append((self.t_plant, self.true_gap, self.current))
+
+    def _gap(self, b):
+        self.gaps_seen += 1
 
     def _r(self, m):
         self.r = m.data

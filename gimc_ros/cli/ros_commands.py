@@ -215,12 +215,15 @@ def add_subcommands(subparsers) -> None:
         p.add_argument("--domain", type=DOMAIN, default=None,
                        help="ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID; demo: random 100-230)")
 
-    p = subparsers.add_parser("demo", help="start both nodes, 1 mm step, 1.5 ms delay at +0.5 s, "
-                              "live |r| vs J_th and switches; plots + metrics.json")
+    p = subparsers.add_parser("demo", help="start both nodes on a scenario file (default: 1 mm step at 0.3 s, "
+                              "1.5 ms delay at 0.8 s), live |r| vs J_th and switches; the offline twin; "
+                              "plots, metrics.json, trace.csv")
     common(p)
     p.add_argument("--out", default="out/demo", help="output directory")
-    p.add_argument("--duration", type=bounded(float, 0.5, 600, unit="s"), default=3.0,
-                   help="seconds (plant time) after the step")
+    p.add_argument("--scenario-file", default=None, metavar="FILE",
+                   help="the case to run live (docs/scenario-files.md; default: the shipped demo.yaml)")
+    p.add_argument("--duration", type=bounded(float, 0.5, 600, unit="s"), default=None,
+                   help="plant seconds to run (default: the scenario's duration_s)")
     p.add_argument("--timing", choices=("realtime", "lockstep"), default="realtime")
     p.add_argument("--rt-priority", type=bounded(int, 0, 99), default=50,
                    help="SCHED_FIFO priority for both nodes (0: normal scheduling; refused "

@@ -20,7 +20,7 @@ def _yaml_value(v) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, str):
-        return v
+        return v if v else "''"  # an empty string, not YAML's null
     return repr(v)
 
 

@@ -31,11 +31,12 @@ class HotReader:
         self.topic_name = self._sub.get_topic_name()
 
     def wait_ns(self, timeout_ns: int) -> None:
-        """Once per sample (or less): block up to ``timeout_ns`` for a message; GIL released."""
+        """Once per sample (or less): block up to ``timeout_ns`` for a message; GIL released. A
+        timeout <= 0 polls (rcl would wait forever on a negative one)."""
         ws = self._ws
         ws.clear_entities()
         ws.add_subscription(self._sub)
-        ws.wait(timeout_ns)
+        ws.wait(timeout_ns if timeout_ns > 0 else 0)
 
     def take(self):
         """Once per message: the serialised message (bytes), or None if there is none."""

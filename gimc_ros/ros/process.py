@@ -40,6 +40,8 @@ def parse_node_args(argv, prog: str, description: str):
     ap.add_argument("--stats-out", default=None, metavar="PATH",
                     help="write the probes of the whole run (every tick / step, for gimc bench) "
                          "as JSON to PATH at exit")
+    ap.add_argument("--trace-out", default=None, metavar="PATH",
+                    help="write the node's own per-sample trace (gimc_ros.sim.trace) as CSV to PATH at exit")
     if prog == "plant_sim_node":
         ap.add_argument("--duration", type=float, default=None, metavar="S",
                         help="stop after S seconds of samples (default: run until interrupted)")

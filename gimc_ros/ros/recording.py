@@ -115,12 +115,13 @@ def read_bag(path: Path) -> Bag:
 def completeness(bag: Bag, plant: dict, controller: dict) -> dict:
     """Compare a bag with what the nodes say they published (their ``--stats-out`` counts).
 
-    ``plant['published']`` gap samples; ``controller['published']`` answered measurements
+    ``plant['published']`` gap samples (+ ``warmup_published``, the real-time warm-up's before
+    sample 0); ``controller['published']`` answered measurements
     (coil_current + residual + residual_f + switch_state each), ``controller['safe_commands']``
     extra coil_current messages of the lost-peer watchdog. Returns per topic published /
     recorded / missing, and the stamp checks: recorded gap stamps distinct and increasing, and
     every recorded command's stamp one of the recorded measurements'."""
-    n_gap = int(plant["published"])
+    n_gap = int(plant["published"]) + int(plant.get("warmup_published", 0))
     n_ans = int(controller["published"])
     expect = {"gap": n_gap, "coil_current": n_ans + int(controller.get("safe_commands", 0)),
               "residual": n_ans, "residual_f": n_ans, "switch_state": n_ans}

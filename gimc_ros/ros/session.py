@@ -144,9 +144,9 @@ class RosSession:
         return bool(r.successful), r.reason
 
     # ---------------------------------------------------------------- topics
-    def subscribe(self, topic: str, callback):
+    def subscribe(self, topic: str, callback, raw: bool = False):
         key, mtype, qos = topic_type(topic)
-        return self.node.create_subscription(mtype, key, callback, qos_for(qos))
+        return self.node.create_subscription(mtype, key, callback, qos_for(qos), raw=raw)
 
     def wait_for(self, predicate, timeout: float, period: float = 0.02) -> bool:
         end = time.monotonic() + timeout

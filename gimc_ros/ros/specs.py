@@ -32,10 +32,15 @@ def plant_specs() -> list[ParamSpec]:
         ParamSpec("true_state_every", 1, "publish true_state every N samples", "int", lo=1, hi=1000,
                   read_only=True),
         ParamSpec("wait_for_controller", True, "hold sample 0 until gap has wait_for_subscribers "
-                  "subscribers and coil_current a publisher", "bool", read_only=True),
+                  "subscribers and coil_current a publisher, and until the controller answers (real "
+                  "time: a warm-up of at-rest samples before sample 0; lockstep: sample 0 re-sent)",
+                  "bool", read_only=True),
         ParamSpec("wait_for_subscribers", 1, "with wait_for_controller: the gap subscribers to wait "
                   "for (2 = the controller and a recorder, so the bag has sample 0)", "int", lo=1,
                   hi=100, read_only=True),
+        ParamSpec("scenario_file", "", "a scenario file (docs/scenario-files.md): its plant: values are "
+                  "set at start, its plant events applied at their samples (the same sample as offline; "
+                  "lockstep: reproducible run to run); '' = none", "str", read_only=True),
         ParamSpec("rt_priority", 50, "SCHED_FIFO priority of the 1 kHz loop thread (0: normal; refused "
                   "without CAP_SYS_NICE / an rtprio limit: then a WARN and normal scheduling)", "int", lo=0, hi=99, read_only=True),
         ParamSpec("mass_kg", p.mass_kg, "ball mass (nominal 0.357 kg; Table II: 0.197 kg)",
@@ -81,6 +86,9 @@ def controller_specs(threshold: float) -> list[ParamSpec]:
                   "Q's), 'running' (nothing, the paper's structure)", "str", choices=SWITCH_INITS),
         ParamSpec("ramp_s", 0.0, "time over which q's gain moves between 0 and 1 on a switch",
                   lo=0.0, hi=10.0, unit="s"),
+        ParamSpec("scenario_file", "", "a scenario file (docs/scenario-files.md): its reference_m events "
+                  "are applied at the measurement whose stamp is their plant time (sample 0: the plant's "
+                  "start event); '' = none", "str", read_only=True),
         ParamSpec("rt_priority", 50, "SCHED_FIFO priority of the measurement -> command thread (0: normal; "
                   "refused without CAP_SYS_NICE / an rtprio limit: then a WARN and normal scheduling)", "int", lo=0, hi=99, read_only=True),
         ParamSpec("stale_after_s", 0.01, "no measurement for this long = measurements stale: "

@@ -162,13 +162,15 @@ def simulate(design: GimcDesign, controller: str, scenario: Scenario, threshold:
              latency_s: float = 0.0, noise_std_m: float = 2e-6, seed: int = 1,
              step_m: float = STEP_M, step_back_s: float | None = None, stalls=(),
              stall_mode: str = "skip", hold_on_stall: bool = False, jitter: Jitter | None = None,
-             **switch_kw) -> Trace:
+             wire_float32: bool = False, **switch_kw) -> Trace:
     """Closed loop: sample, step the controller, queue the command ``latency_s`` later (the
     timing model of the ROS service), integrate one sample. ``switch_kw`` go to
     :class:`GimcStepper` (detector, rule, ramp_s, switch_init, ...). ``stalls``: (t_s,
     duration_s) in which the controller does not run (:data:`STALL_MODES`); ``hold_on_stall``:
     it calls ``hold_evidence(missed samples)`` when it resumes, as the controller node does.
     ``jitter``: per-sample latency (:class:`Jitter`, seeded by ``seed``) added to ``latency_s``.
+    ``wire_float32``: the controller gets the measurement as the ``gap`` topic carries it
+    (``sensor_msgs/Range.range`` is a float32: ~0.5 nm at 5 mm), for sample-exact live twins.
     Faults (plant parameters) apply at the first sample with ``k Ts >= t_s``, equal times in the
     given order, before that sample's measurement (as plant_sim_node); ``scenario.plant`` sets
     parameters at t = 0."""
@@ -200,6 +202,8 @@ def simulate(design: GimcDesign, controller: str, scenario: Scenario, threshold:
             fi += 1
         ref = refs[k]
         y = sim.measure()
+        if wire_float32:
+            y = float(np.float32(y))
         if stalled[k] == 1:
             missed += 1
             if stall_mode == "backlog":
