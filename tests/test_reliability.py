@@ -193,6 +193,12 @@ def test_bad_measurements_are_held_counted_and_reported(nodes, probe):
     nodes.alive()
 
 
+def _busy_cpu_s() -> float:
+    """CPU-seconds the whole machine has been busy (all cores, /proc/stat: not idle, not iowait)."""
+    v = [int(x) for x in open("/proc/stat").readline().split()[1:]]
+    return (sum(v) - v[3] - v[4]) / os.sysconf("SC_CLK_TCK")
+
+
 def _diag_after(probe, node, t_wall):
     with probe.lock:
         return [v for s, v in probe.diag.get(node, []) if s >= t_wall]
@@ -212,9 +218,11 @@ def test_overload_on_both_cores_nothing_crashes_misses_counted_loop_recovers(nod
     t0 = time.time()
     hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"], start_new_session=True)
             for _ in range(2 * len(os.sched_getaffinity(0)))]
+    busy0 = _busy_cpu_s()
     try:
         time.sleep(5.0)
         nodes.alive()
+        busy_s = _busy_cpu_s() - busy0
         hog_cpu_s = sum(sum(int(x) for x in open(f"/proc/{h.pid}/stat").read().split(")")[1].split()[11:13])
                         for h in hogs) / os.sysconf("SC_CLK_TCK")
     finally:
@@ -244,9 +252,11 @@ def test_overload_on_both_cores_nothing_crashes_misses_counted_loop_recovers(nod
              pe["answer_rate_hz"], pe["latency_p99_us"]))
     for k, v in cost.items():  # counters only count up; "unanswered" may lose the one in flight
         assert v >= (-2 if "unanswered" in k else 0), (k, v)
-    # the load was real: the hogs had most of both cores (what the loops lost is counted above;
-    # at SCHED_FIFO it is near zero, at normal scheduling hundreds of late ticks)
-    assert hog_cpu_s > 0.5 * 5.0 * len(os.sched_getaffinity(0)), hog_cpu_s
+    # the load was real: the machine's cores were busy most of the 5 s (the hogs', or, on a machine
+    # already loaded by others, theirs: the hogs then get less, hog_cpu_s is printed); what the
+    # loops lost is counted above (at SCHED_FIFO near zero, at normal scheduling hundreds of late ticks)
+    print(f"overload: machine busy {busy_s:.2f} CPU-s of {5.0 * os.cpu_count():.0f}, hogs {hog_cpu_s:.2f} CPU-s")
+    assert busy_s > 0.8 * 5.0 * os.cpu_count(), (busy_s, hog_cpu_s)
     # recovered: the last periods run at 1 kHz, answered, nothing new missed, not in the safe state
     # (invariants, not rates near their measured values: a shared VM may still be noisy here)
     dt = (pe["t_sim_s"] - p1["t_sim_s"])
