@@ -22,6 +22,8 @@
     # --- read-only (start-up only) ---
     # a finite float in (0, 1e-06] m^2: E_th on the energy statistic (EWMA of (f - r)^2, tau 0.3 s); default: the calibrated value stored with the controllers
     energy_threshold: 4.4890130153730625e-10
+    # a finite float in (0, 1e-06] m^2: S_th on the persistent statistic (EWMA of (f - r)^2 clipped at 2e-10 m^2, tau 1 s: K0's limit cycles under J_th and E_th, docs/detection.md); default: the calibrated value stored with the controllers
+    persistent_threshold: 5.7616928586381164e-11
     # a finite float in [0, 2] s: after the loop was late (stamp gap, late stamp, plant stall): this long (+ the missed samples) no evidence switches on (hold_evidence; window by gimc study stall)
     evidence_hold_s: 0.2
     # a str: a scenario file (docs/scenario-files.md): its reference_m events are applied at the measurement whose stamp is their plant time (sample 0: the plant's start event); '' = none

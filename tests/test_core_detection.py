@@ -1,6 +1,6 @@
-"""Issue 12: the energy statistic (second detector), the set-point gate, the 'evidence' rule that
-switches back to K0 when the fault clears, the evidence hold after a host stall, and the cause of
-the last switch (docs/detection.md)."""
+"""Issue 12: the energy statistic (second detector), the persistent statistic (K0's limit cycles),
+the set-point gate, the 'evidence' rule that switches back to K0 when the fault clears, the
+evidence hold after a host stall, and the cause of the last switch (docs/detection.md)."""
 import math
 import tracemalloc
 
@@ -10,7 +10,7 @@ import pytest
 from gimc_ros.control.design import GimcDesign, load_detector_thresholds, load_latency_budget, load_threshold
 from gimc_ros.control.detector import CAUSES, Switch
 from gimc_ros.control.stepper import EVIDENCE_HOLD_S, GimcStepper
-from gimc_ros.experiments.calibration import DETECTOR_PROFILES, calibrate_detector
+from gimc_ros.experiments.calibration import DETECTOR_PROFILES, calibrate_detector, nominal_detector_run, persistent_statistic
 from gimc_ros.sim.closedloop import LEGACY, LIVE_JITTER, Scenario, metrics, simulate
 
 
@@ -23,23 +23,33 @@ def test_artefact_holds_the_second_thresholds_by_7(design):
     th = load_detector_thresholds()
     assert 0 < th["energy_threshold"] < 1e-9 and th["step_threshold"] > load_threshold()
     assert design.energy_threshold == th["energy_threshold"] and design.step_threshold == th["step_threshold"]
-    cal = calibrate_detector(design, load_latency_budget(), seeds=(1,))
+    cal = calibrate_detector(design, load_latency_budget(), seeds=(1,), long_runs=False)
     assert cal["energy_threshold"] == pytest.approx(th["energy_threshold"], rel=0.2)
     assert cal["step_threshold"] == pytest.approx(th["step_threshold"], rel=0.2)
     # outside the set-point gates |r| stays well below J_th: the gate removes the up-move alarms
     assert cal["max_abs_r_outside_gate"] < 0.5 * load_threshold()
+    # S_th: the artefact's is calibrated with the long at-rest runs too (here without them: the
+    # short runs alone underestimate it)
+    assert 0 < th["persistent_threshold"] < 0.5 * th["energy_threshold"]
+    assert design.persistent_threshold == th["persistent_threshold"]
+    assert 0.8 * th["persistent_threshold"] < cal["persistent_threshold"] < th["persistent_threshold"]
 
 
 def test_defaults_are_combined_and_evidence_and_the_old_detector_is_reachable(design):
     st = GimcStepper(design, load_threshold())
     assert st.detector == "combined" and st.switch.rule == "evidence"
     assert st.energy_threshold == design.energy_threshold and st.step_threshold == design.step_threshold
+    assert st.persistent_threshold == design.persistent_threshold
     old = GimcStepper(design, load_threshold(), **LEGACY)
     assert math.isinf(old.energy_threshold) and old.step_threshold == load_threshold()
+    assert math.isinf(old.persistent_threshold)
     st.set_detector("residual")
-    assert math.isinf(st.energy_threshold)
+    assert math.isinf(st.energy_threshold) and math.isinf(st.persistent_threshold)
     st.set_detector("combined")
     assert st.energy_threshold == design.energy_threshold
+    assert st.persistent_threshold == design.persistent_threshold
+    st.set_rule("latched")
+    assert st.persistent_threshold == design.persistent_threshold
     with pytest.raises(ValueError):
         GimcStepper(design, load_threshold(), detector="psychic")
 
@@ -51,6 +61,54 @@ def test_gated_alarm_uses_the_step_threshold_and_ignores_the_energy():
     s2 = Switch(1.0, "latched", step_threshold=3.0)
     assert s2.update(3.5, 0.0, 0.0, gated=True) and s2.last_cause == "residual_gated"
     assert Switch(2.0, step_threshold=1.0).step_threshold == 2.0  # never below J_th
+
+
+def test_persistent_statistic_alarms_after_the_others_and_blocks_quiet():
+    s = Switch(1.0, "latched", energy_threshold=1.0, persistent_threshold=0.5)
+    assert not s.update(0.1, 0.0, 0.5, gated=False, slow=0.4)
+    assert not s.update(0.1, 0.001, 0.5, gated=True, slow=0.6)  # gated: s does not count
+    assert s.update(0.1, 0.002, 0.5, gated=False, slow=0.6) and s.last_cause == "persistent"
+    assert s.last_slow == 0.6 and "persistent" in CAUSES
+    s2 = Switch(1.0, "latched", energy_threshold=1.0, persistent_threshold=0.5)
+    assert s2.update(0.1, 0.0, 1.5, slow=0.6) and s2.last_cause == "energy"  # energy first
+    # evidence rule: not quiet (no switch back) while s >= off_ratio S_th
+    e = Switch(1.0, "evidence", energy_threshold=1.0, persistent_threshold=0.5, hold_s=1.0, quiet_s=0.5)
+    assert e.update(2.0, 0.0)
+    on = [e.update(0.1, 1e-3 * i, 0.1, slow=0.3) for i in range(1, 3000)]
+    assert all(on)
+    on = [e.update(0.1, 3.0 + 1e-3 * i, 0.1, slow=0.2) for i in range(1, 700)]
+    assert not all(on) and e.last_cause == "probe"
+    with pytest.raises(ValueError):
+        Switch(1.0, persistent_threshold=0.0)
+
+
+def test_stepper_persistent_statistic_is_the_clipped_slow_ewma(design):
+    """The stepper's s equals calibration.persistent_statistic on the same samples (armed, outside
+    the gates and holds), bit for bit; one huge sample lifts s by at most dt / tau x the clip."""
+    st = GimcStepper(design, load_threshold(), rule="latched", energy_threshold=math.inf, step_threshold=1.0,
+                     persistent_threshold=math.inf)
+    rng = np.random.default_rng(3)
+    n = 3000
+    gaps = (5e-3 + 2e-6 * rng.standard_normal(n) + 2e-5 * np.sin(np.arange(n) * 0.5)).tolist()
+    refs = [1e-3 if 1200 <= k < 2000 else 0.0 for k in range(n)]
+    rec = {k: np.zeros(n) for k in ("f", "r", "s")}
+    flags = {k: np.zeros(n, dtype=bool) for k in ("gated", "held")}
+    for k in range(n):
+        if k == 1500:
+            st.hold_evidence(5)
+        res = st.step(gaps[k], refs[k])
+        rec["f"][k], rec["r"][k], rec["s"][k] = res.residual_f, res.residual_r, res.slow
+        flags["gated"][k], flags["held"][k] = res.gated, res.held
+    tr = type("T", (), dict(t_s=np.arange(n) * st.dt, **rec, **flags))
+    assert flags["gated"].any() and flags["held"].any() and rec["s"].max() > 0
+    assert np.array_equal(persistent_statistic(tr), rec["s"])
+    st = GimcStepper(design, load_threshold(), arm_after_s=0.0, energy_threshold=math.inf, step_threshold=1.0)
+    st.step(5e-3)
+    s0 = st.slow
+    st.step(5e-3 + 2e-3)
+    assert 0 < st.slow - s0 <= st._a_s * st._clip_s * (1 + 1e-12) and st.result.slow == st.slow
+    st.reset()
+    assert st.slow == 0.0
 
 
 def test_evidence_rule_seen_and_unseen_paths_and_backoff():
@@ -127,10 +185,31 @@ def test_hold_evidence_window_and_energy_freeze(design):
     assert st.last_cause in ("residual", "energy") and st.last_cause_t_s >= n * st.dt
 
 
+@pytest.mark.parametrize("mass", [0.4, 0.375])
+def test_the_limit_cycle_cells_switch_at_latency_0_on_the_persistent_statistic(design, mass):
+    """(0.4 kg, 1.5 ms) and (0.375 kg, 1.5 ms): K0's limit cycle has |r| under J_th and e under the
+    jitter-calibrated E_th; the persistent statistic catches it (without it: no switch, fails)."""
+    sc = Scenario("cell", "", 3.0, None, [(0.5, "mass_kg", mass), (0.5, "delay_s", 1.5e-3)], 0.5)
+    off = metrics(simulate(design, "GIMC_detector", sc, load_threshold(), persistent_threshold=math.inf), sc)
+    assert off["oscillating"] and not off["switch_times_s"]
+    tr = simulate(design, "GIMC_detector", sc, load_threshold())
+    m = metrics(tr, sc)
+    assert m["levitated"] and not m["oscillating"] and m["switch_times_s"] and m["switch_times_s"][0] < 2.5
+    k = int(round(m["switch_times_s"][0] / 1e-3))
+    assert np.abs(tr.r[k]) < load_threshold() and tr.energy[k] < design.energy_threshold  # neither of the others
+
+
+@pytest.mark.parametrize("seed", [403, 507])
+def test_the_persistent_statistic_stays_under_s_th_on_30_s_jittered_at_rest(design, seed):
+    """30 s at rest with the live jitter, unseen seeds, GIMC held on K0: s stays under S_th."""
+    tr = nominal_detector_run(design, DETECTOR_PROFILES[0], seed, jitter=LIVE_JITTER, duration_s=30.0)
+    assert persistent_statistic(tr).max() < design.persistent_threshold
+
+
 def test_the_limit_cycle_cell_under_the_live_jitter(design):
-    """(0.4 kg, 1.5 ms): K0 settles into an ~11 um limit cycle with |r| under J_th. At a constant
-    latency 0 its energy (~1.4e-10) is under the jitter-calibrated E_th (the trade-off of
-    docs/detection.md); with the live loop's latency jitter the cycle grows and |r| catches it."""
+    """(0.4 kg, 1.5 ms): K0 settles into an ~11 um limit cycle with |r| under J_th and e under
+    E_th (at latency 0 the persistent statistic catches it, test above); with the live loop's
+    latency jitter the cycle grows and |r| catches it."""
     sc = Scenario("cell", "", 3.0, None, [(0.5, "mass_kg", 0.4), (0.5, "delay_s", 1.5e-3)], 0.5)
     today = metrics(simulate(design, "GIMC_detector", sc, load_threshold(), **LEGACY), sc)
     st = GimcStepper(design, load_threshold())

@@ -48,12 +48,13 @@ def synthesize_all(p: MaglevParams = NOMINAL, timeout_s: float = 60.0) -> dict:
 
 def save_artefact(designs: dict, threshold: float, latency_budget_s: float, detector: dict,
                   path: Path = ARTEFACT) -> None:
-    """Write K0, K, J_th, the latency budget and the detector's E_th and J_step (``detector``:
+    """Write K0, K, J_th, the latency budget and the detector's E_th, S_th and J_step (``detector``:
     :func:`gimc_ros.experiments.calibration.calibrate_detector`, which ``gimc design`` runs)."""
     arrays = {"version": np.array(ARTEFACT_VERSION), "Ts_s": np.array(TS_S),
               "threshold": np.array(threshold), "latency_budget_s": np.array(latency_budget_s),
               "energy_threshold": np.array(float(detector["energy_threshold"])),
-              "step_threshold": np.array(float(detector["step_threshold"]))}
+              "step_threshold": np.array(float(detector["step_threshold"])),
+              "persistent_threshold": np.array(float(detector.get("persistent_threshold", math.inf)))}
     for name, (K, gam, w) in designs.items():
         for m in "ABCD":
             arrays[f"{name}_{m}"] = getattr(K, m)
@@ -70,10 +71,13 @@ def load_threshold(path: Path = ARTEFACT) -> float:
 
 
 def load_detector_thresholds(path: Path = ARTEFACT) -> dict:
-    """E_th (energy statistic) and J_step (|r| inside the set-point gate), both by (7), stored by
-    ``gimc design``. An artefact without them gives inf and None (energy off, no gate on |r|)."""
+    """E_th (energy statistic), S_th (persistent statistic) and J_step (|r| inside the set-point
+    gate), all by (7), stored by ``gimc design``. An artefact without them gives inf, inf and None
+    (energy off, persistent statistic off, no gate on |r|)."""
     with np.load(path) as z:
         return {"energy_threshold": float(z["energy_threshold"]) if "energy_threshold" in z else math.inf,
+                "persistent_threshold": (float(z["persistent_threshold"]) if "persistent_threshold" in z
+                                         else math.inf),
                 "step_threshold": float(z["step_threshold"]) if "step_threshold" in z else None}
 
 
@@ -111,8 +115,8 @@ class GimcDesign:
 
     plant: ZOH model of (12); L: its observer gain (17); k0, k: discretised K0 and K;
     Lk: K0's factorisation gain (18); q: Q of (5); h: the detector filter H (19);
-    energy_threshold E_th and step_threshold J_step: the detector's second thresholds by (7)
-    (docs/detection.md), from the artefact.
+    energy_threshold E_th, persistent_threshold S_th and step_threshold J_step: the detector's
+    other thresholds by (7) (docs/detection.md), from the artefact.
     """
 
     params: MaglevParams
@@ -127,6 +131,7 @@ class GimcDesign:
     gamma: dict
     energy_threshold: float = math.inf
     step_threshold: float | None = None
+    persistent_threshold: float = math.inf
 
     @classmethod
     def build(cls, designs: dict | None = None, p: MaglevParams = NOMINAL, dt: float = TS_S,

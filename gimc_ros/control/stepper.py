@@ -12,7 +12,7 @@ import math
 import numpy as np
 
 from .design import GimcDesign, stepper_matrices
-from .detector import ENERGY_TAU_S, GATE_S, GATE_STEP_M, Switch
+from .detector import ENERGY_TAU_S, GATE_S, GATE_STEP_M, PERSIST_CLIP_M2, PERSIST_TAU_S, Switch
 from .factorization import DSS
 
 MODES = ("auto", "k0", "k")
@@ -24,8 +24,8 @@ MODES = ("auto", "k0", "k")
 SWITCH_INITS = ("running", "q_reset", "k_reset", "bumpless")
 
 
-#: the detection statistics: 'combined' (|r| > J_th or energy > E_th, set-point gate, the default)
-#: or 'residual' (|r| > J_th only: the detector before issue 12)
+#: the detection statistics: 'combined' (|r| > J_th or energy > E_th or persistent s > S_th,
+#: set-point gate, the default) or 'residual' (|r| > J_th only: the detector before issue 12)
 DETECTORS = ("combined", "residual")
 #: evidence hold after the loop itself was late (``GimcStepper.hold_evidence``), s: chosen by
 #: ``gimc study stall`` (docs/detection.md)
@@ -35,7 +35,7 @@ EVIDENCE_HOLD_S = 0.2
 class StepResult:
     """Filled in place by :meth:`GimcStepper.step` (no allocation per step)."""
 
-    __slots__ = ("current_A", "residual_f", "residual_r", "abs_r", "energy", "gated", "held",
+    __slots__ = ("current_A", "residual_f", "residual_r", "abs_r", "energy", "slow", "gated", "held",
                  "switch_on", "valid")
 
     def __init__(self):
@@ -44,6 +44,7 @@ class StepResult:
         self.residual_r = 0.0
         self.abs_r = 0.0
         self.energy = 0.0
+        self.slow = 0.0  #: the persistent statistic s (m^2)
         self.gated = False
         self.held = False
         self.switch_on = False
@@ -54,11 +55,10 @@ class GimcStepper:
     """GIMC controller with detector and switch, stepped once per 1 ms sample (Fig. 2).
 
     ``mode``: 'auto' (switch decides), 'k0' (q never applied), 'k' (q always applied: the plain
-    GIMC of Fig. 1, whose y -> u map is K). ``detector``: one of :data:`DETECTORS`; 'combined'
-    takes E_th and J_step from the design (the artefact) unless ``energy_threshold`` /
-    ``step_threshold`` are given. ``rule`` and ``switch_kw`` (hold_s, quiet_s, settle_s,
-    probe_s, max_dwell_s) go to :class:`~gimc_ros.control.detector.Switch`; ``ramp_s``,
-    ``switch_init`` (:data:`SWITCH_INITS`) and ``arm_after_s`` as in docs/design.md. The paper's
+    GIMC of Fig. 1, whose y -> u map is K). ``detector``: one of :data:`DETECTORS`; 'combined' takes E_th, S_th and J_step
+    from the design (the artefact) unless ``energy_threshold``, ``persistent_threshold``, ``step_threshold`` are given.
+    ``rule`` and ``switch_kw`` (hold_s, quiet_s, settle_s, probe_s, max_dwell_s) go to :class:`~gimc_ros.control.detector.Switch`;
+    ``ramp_s``, ``switch_init`` (:data:`SWITCH_INITS`) and ``arm_after_s`` as in docs/design.md. The paper's
     hard switch is ``detector='residual', rule='memoryless', ramp_s=0, switch_init='running'``.
 
     ``step(gap_m, reference_m)``: measured absolute gap (m), set-point as an offset from X (m,
@@ -75,7 +75,8 @@ class GimcStepper:
                  detector: str = "combined", energy_threshold: float | None = None,
                  step_threshold: float | None = None, energy_tau_s: float = ENERGY_TAU_S,
                  gate_s: float = GATE_S, gate_step_m: float = GATE_STEP_M,
-                 evidence_hold_s: float = EVIDENCE_HOLD_S, **switch_kw):
+                 evidence_hold_s: float = EVIDENCE_HOLD_S, persistent_threshold: float | None = None,
+                 **switch_kw):
         self.design = d = design
         if mode not in MODES:
             raise ValueError(f"mode {mode!r} is not one of {MODES}")
@@ -85,16 +86,13 @@ class GimcStepper:
             raise ValueError("energy_tau_s must be >= dt, gate_s and evidence_hold_s >= 0, gate_step_m > 0")
         self.mode = mode
         self.detector = detector
-        if detector == "residual":
-            energy_threshold, step_threshold = math.inf, None
-        else:
-            energy_threshold = d.energy_threshold if energy_threshold is None else energy_threshold
-            step_threshold = d.step_threshold if step_threshold is None else step_threshold
-        self._switch_kw = dict(switch_kw, energy_threshold=energy_threshold, step_threshold=step_threshold)
+        self._switch_kw = dict(switch_kw, **self._thresholds(detector, energy_threshold=energy_threshold,
+                               step_threshold=step_threshold, persistent_threshold=persistent_threshold))
         self.switch = Switch(threshold, rule, off_ratio, dwell_s, **self._switch_kw)
         p = d.params
         self.dt = d.dt
         self._a_e = d.dt / energy_tau_s
+        self._a_s, self._clip_s = d.dt / PERSIST_TAU_S, PERSIST_CLIP_M2  # the persistent statistic s
         self._gate_n = int(round(gate_s / d.dt))
         self._hold_n = int(round(evidence_hold_s / d.dt))
         self.gate_step_m = float(gate_step_m)
@@ -135,7 +133,7 @@ class GimcStepper:
         self.switch.reset()
         self.q_gain = 0.0
         self.k = 0
-        self.energy = 0.0  # energy statistic e
+        self.energy = self.slow = 0.0  # energy statistic e, persistent statistic s
         self._ref_prev = 0.0
         self._gate_until_k = 0
         self._hold_until_k = 0
@@ -181,6 +179,7 @@ class GimcStepper:
         return self.switch.last_t_s
 
     energy_threshold = property(lambda self: self.switch.energy_threshold, doc="E_th (m^2)")
+    persistent_threshold = property(lambda self: self.switch.persistent_threshold, doc="S_th (m^2)")
     step_threshold = property(lambda self: self.switch.step_threshold, doc="J_step (m)")
 
     @property
@@ -217,22 +216,27 @@ class GimcStepper:
     def set_rule(self, rule: str) -> None:
         """Change the switch rule (re-arms the switch: it starts off)."""
         sw = self.switch
-        self._switch_kw.update(probe_s=sw.probe_s, max_dwell_s=sw.max_dwell_s,
-                               energy_threshold=sw.energy_threshold)
+        self._switch_kw.update(probe_s=sw.probe_s, max_dwell_s=sw.max_dwell_s, energy_threshold=sw.energy_threshold,
+                               persistent_threshold=sw.persistent_threshold)
         self.switch = Switch(sw.threshold, rule, sw.off_ratio, sw.dwell_s, **self._switch_kw)
 
     def set_detector(self, detector: str) -> None:
-        """Change the detection statistics (:data:`DETECTORS`; 'combined' with the design's E_th
-        and J_step); re-arms the switch like :meth:`set_rule`."""
+        """Change the detection statistics (:data:`DETECTORS`; 'combined' with the design's E_th,
+        S_th and J_step); re-arms the switch like :meth:`set_rule`."""
         if detector not in DETECTORS:
             raise ValueError(f"detector {detector!r} is not one of {DETECTORS}")
-        d = self.design
-        comb = detector == "combined"
-        self._switch_kw.update(energy_threshold=d.energy_threshold if comb else math.inf,
-                               step_threshold=d.step_threshold if comb else None)
+        self._switch_kw.update(self._thresholds(detector))
         self.detector = detector
         sw = self.switch
         self.switch = Switch(sw.threshold, sw.rule, sw.off_ratio, sw.dwell_s, **self._switch_kw)
+
+    def _thresholds(self, detector: str, **given) -> dict:
+        """E_th, J_step and S_th: all off for 'residual'; else ``given`` (not None) or the design's."""
+        d = self.design
+        if detector == "residual":
+            return dict(energy_threshold=math.inf, step_threshold=None, persistent_threshold=math.inf)
+        th = dict(energy_threshold=d.energy_threshold, step_threshold=d.step_threshold, persistent_threshold=d.persistent_threshold)
+        return {k: v if given.get(k) is None else given[k] for k, v in th.items()}
 
     def set_mode(self, mode: str) -> None:
         if mode not in MODES:
@@ -259,7 +263,7 @@ class GimcStepper:
     # ----------------------------------------------------------------------------------------
     # long: the once-per-sample path in one frame (no Python calls)
     def step(self, gap_m: float, reference_m: float = 0.0) -> StepResult:
-        """Once per sample: f (4), r (6), the energy, the switch (7), u = u0 + g q (5); allocates
+        """Once per sample: f (4), r (6), the energy and s, the switch (7), u = u0 + g q (5); allocates
         nothing (``tests/test_core_gimc.py``, ``tests/test_core_detection.py``)."""
         res = self.result
         if not (self.gap_lo_m <= gap_m <= self.gap_hi_m):  # NaN fails too
@@ -287,18 +291,20 @@ class GimcStepper:
         gated = k < self._gate_until_k
         held = k < self._hold_until_k
         armed = k >= self._arm_k
-        e = self.energy
+        e, s = self.energy, self.slow  # the energy and the persistent statistic s
         if armed and not gated and not held:
             dfr = f - r
-            e = e + self._a_e * (dfr * dfr - e)
-            self.energy = e
+            z = dfr * dfr
+            e = e + self._a_e * (z - e)
+            s = s + self._a_s * ((z if z < self._clip_s else self._clip_s) - s)  # clipped (docs/detection.md)
+            self.energy, self.slow = e, s
         mode = self.mode
         if mode == "auto":
             sw = self.switch
             if not armed or (held and not sw.on):
                 on = sw.on  # a hold: nothing counts toward switching on
             else:
-                on = sw.update(abs_r, t, e, gated or held)
+                on = sw.update(abs_r, t, e, gated or held, s)
         else:
             on = mode == "k"
         # once per switch-on, and only from the loop fully on K0 (g = 0): a switch-on in the
@@ -338,7 +344,7 @@ class GimcStepper:
         res.residual_f = f
         res.residual_r = r
         res.abs_r = abs_r
-        res.energy = e
+        res.energy, res.slow = e, s
         res.gated = gated
         res.held = held
         res.switch_on = on

@@ -44,7 +44,8 @@ def _fault_stats(args) -> tuple[np.ndarray, np.ndarray]:
     """|r| and the energy after a fault at 0.5 s with GIMC held on K0 (what the detector sees)."""
     design, faults = args
     sc = Scenario("fault", "", 2.5, None, faults, 0.5)
-    tr = simulate(design, "GIMC_detector", sc, 1.0, rule="latched", energy_threshold=float("inf"))
+    tr = simulate(design, "GIMC_detector", sc, 1.0, rule="latched", energy_threshold=float("inf"),
+                  persistent_threshold=float("inf"))
     w = tr.t_s >= 0.5
     return np.abs(tr.r[w]), tr.energy[w]
 

@@ -77,6 +77,10 @@ def controller_specs(threshold: float) -> list[ParamSpec]:
         ParamSpec("energy_threshold", dth["energy_threshold"], "E_th on the energy statistic (EWMA of "
                   "(f - r)^2, tau 0.3 s); default: the calibrated value stored with the controllers",
                   lo=0.0, hi=1e-6, lo_open=True, unit="m^2", read_only=True),
+        ParamSpec("persistent_threshold", dth["persistent_threshold"], "S_th on the persistent statistic "
+                  "(EWMA of (f - r)^2 clipped at 2e-10 m^2, tau 1 s: K0's limit cycles under J_th and E_th, "
+                  "docs/detection.md); default: the calibrated value stored with the controllers",
+                  lo=0.0, hi=1e-6, lo_open=True, unit="m^2", read_only=True),
         ParamSpec("evidence_hold_s", EVIDENCE_HOLD_S, "after the loop was late (stamp gap, late stamp, "
                   "plant stall): this long (+ the missed samples) no evidence switches on "
                   "(hold_evidence; window by gimc study stall)", lo=0.0, hi=2.0, unit="s", read_only=True),
