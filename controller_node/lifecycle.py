@@ -22,7 +22,8 @@ class ControllerLifecycle:
             g = lambda n: self.get_parameter(n).value
             self.stepper = GimcStepper(self.design, g("threshold"), mode=g("mode"), rule=g("rule"),
                                        ramp_s=g("ramp_s"), switch_init=g("switch_init"), detector=g("detector"),
-                                       energy_threshold=g("energy_threshold"), evidence_hold_s=g("evidence_hold_s"))
+                                       energy_threshold=g("energy_threshold"), persistent_threshold=g("persistent_threshold"),
+                                       evidence_hold_s=g("evidence_hold_s"))
         except Exception as e:  # noqa: BLE001 - a bad artefact: refuse the transition, say why
             self.get_logger().error(f"configure failed: {e!r}")
             self.design = self.stepper = None

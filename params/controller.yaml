@@ -13,7 +13,7 @@
     reference_m: 0.0
     # one of 'memoryless', 'latched', 'hysteresis', 'backoff', 'evidence': switch rule: evidence (back to K0 once the fault has cleared, docs/detection.md), memoryless (paper), latched (before issue 12), hysteresis, backoff; changing it re-arms the switch
     rule: evidence
-    # one of 'combined', 'residual': detection statistics: 'combined' (|r| > J_th or energy > E_th, set-point gate), 'residual' (|r| > J_th only, before issue 12); changing it re-arms the switch
+    # one of 'combined', 'residual': detection statistics: 'combined' (|r| > J_th or energy > E_th or persistent > S_th, set-point gate), 'residual' (|r| > J_th only, before issue 12); changing it re-arms the switch
     detector: combined
     # one of 'running', 'q_reset', 'k_reset', 'bumpless': what a switch-on does to the states: 'bumpless' (zero Q's, observer re-seeded at the measurement: f = q = 0, the command continuous), 'k_reset' (zero K0's, the observer's and Q's: K from zero state), 'q_reset' (zero Q's), 'running' (nothing, the paper's structure)
     switch_init: bumpless

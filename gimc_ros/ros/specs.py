@@ -72,8 +72,8 @@ def controller_specs(threshold: float) -> list[ParamSpec]:
                   "docs/detection.md), memoryless (paper), latched (before issue 12), hysteresis, "
                   "backoff; changing it re-arms the switch", "str", choices=SWITCH_RULES),
         ParamSpec("detector", "combined", "detection statistics: 'combined' (|r| > J_th or energy > "
-                  "E_th, set-point gate), 'residual' (|r| > J_th only, before issue 12); changing it "
-                  "re-arms the switch", "str", choices=DETECTORS),
+                  "E_th or persistent > S_th, set-point gate), 'residual' (|r| > J_th only, before "
+                  "issue 12); changing it re-arms the switch", "str", choices=DETECTORS),
         ParamSpec("energy_threshold", dth["energy_threshold"], "E_th on the energy statistic (EWMA of "
                   "(f - r)^2, tau 0.3 s); default: the calibrated value stored with the controllers",
                   lo=0.0, hi=1e-6, lo_open=True, unit="m^2", read_only=True),
