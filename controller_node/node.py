@@ -81,7 +81,8 @@ class ControllerNode(ControllerLifecycle, ControllerScenario, ControllerStatus, 
         self.probe = {n: RunProbe(PROBE_CAPACITY) for n in ("stamp", "rx", "unpack", "step", "pub", "mon")} if probe else {}
         self._stamp_base = 0  # --stats-out: stamps are stored relative to the first one (float64)
         self.trace_out = trace_out
-        self.trace = SampleTrace(CONTROLLER_COLUMNS, PROBE_CAPACITY) if trace_out else None
+        # + headroom for the plant's warm-up samples, which the controller answers too
+        self.trace = SampleTrace(CONTROLLER_COLUMNS, PROBE_CAPACITY + 60_000) if trace_out else None
         self.outbox = Outbox()
         self._init_state()
         self._cmd_buf = JointStatePacker("coil")
@@ -264,6 +265,9 @@ class ControllerNode(ControllerLifecycle, ControllerScenario, ControllerStatus, 
             self.outbox.post("info", "reset: controller states zeroed, switch re-armed", {"kind": "reset"})
         sec, nsec, gap = unpack_range(b)
         sns = sec * NS + nsec
+        if sns == self._last_stamp:  # the same sample again (lockstep re-sends an unanswered one)
+            self.pub_cmd.publish(self._cmd_buf.buf)  # the same answer: stepping twice would
+            return  # advance the controller's states one sample more than the plant's
         late = self._lateness(sns, t_rx)
         if late:
             self.stepper.hold_evidence(late)  # a late loop is not evidence of a plant fault

@@ -38,6 +38,7 @@ class ControllerScenario:
             return
         stamps = sorted(((stamp0 + sample_of(t) * TS_NS, i, v) for i, (t, v) in enumerate(self._ref_events)))
         self._ref_next = NEVER
+        self.reference_m = 0.0  # a (new) run of the file starts at X, as offline
         self._ref_stamps = [(s, v) for s, _, v in stamps]
         self._ref_i = 0
         self._stamp_shift_ns = 0
@@ -51,8 +52,9 @@ class ControllerScenario:
             self.outbox.post("info", f"scenario: reference_m := {st[i][1]!r} at the measurement stamped {sns}",
                              {"kind": "reference", "value": st[i][1]})
             i += 1
-        self._ref_i = i
-        self._ref_next = st[i][0] if i < len(st) else NEVER
+        if self._ref_stamps is st:  # not rescheduled meanwhile by a new start event
+            self._ref_i = i
+            self._ref_next = st[i][0] if i < len(st) else NEVER
 
     def _reflect_reference(self, value: float) -> None:
         """Executor side: the applied event shows in the parameter (not re-applied: a later

@@ -127,6 +127,7 @@ class PlantSimNode(PlantStartup, PlantScenario, PlantStatus, ValidatedNode):
         self._started = False
         self._warm_answers = 0  # answers before sample 0 (real-time warm-up)
         self.warmup_published = 0  # gap messages of the warm-up (before sample 0)
+        self.warmup_skipped = 0  # slots between the warm-up and sample 0 (a late warm-up)
         self._state_due = False
         self._state_every = self.v["true_state_every"]
         self._sent_ns = 0
@@ -199,11 +200,8 @@ class PlantSimNode(PlantStartup, PlantScenario, PlantStatus, ValidatedNode):
             if self.lockstep:
                 timeout_ns = int(self.v["lockstep_timeout_s"] * 1e9)
                 self._await_command(k, time.monotonic_ns() + timeout_ns)
-                while k == 0 and not self._flags[0] and not self._stop.is_set():
-                    # sample 0 is held until answered (the controller may not be active yet):
-                    # sent again, the same bytes, so every run starts the same way
-                    self.pub_gap.publish(self._gap_buf.buf)
-                    self._await_command(0, time.monotonic_ns() + min(timeout_ns, 50_000_000))
+                if k == 0 and self.v["wait_for_controller"]:
+                    self._hold_sample0(timeout_ns)
                 if not self._flags[k % RING] and not self._stop.is_set():
                     self.timeouts += 1
                 self._publish_state()

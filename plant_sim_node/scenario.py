@@ -23,6 +23,10 @@ class PlantScenario:
             return Schedule([])
         from gimc_ros.ros.scenario_file import load_scenario_file
 
+        rate = self.get_parameter("rate_hz").value
+        if rate != 1000.0:  # the controller places its reference events on 1 ms stamps
+            raise ValueError(f"scenario_file needs rate_hz = 1000.0 (got {rate!r}): events are placed at 1 ms samples")
+
         sc = load_scenario_file(path)
         for name, value in sc.plant.items():
             r = self.set_parameters([Parameter(name, value=float(value))])[0]

@@ -18,13 +18,28 @@ class PlantStartup:
         t_log = time.monotonic()
         while not self._stop.is_set():
             if (self.pub_gap.get_subscription_count() >= self.v["wait_for_subscribers"]
-                    and self.sub_cmd.get_publisher_count() > 0):
+                    and self.sub_cmd.get_publisher_count() > 0
+                    and (not len(self.schedule) and not self.v["scenario_file"]
+                         or self.pub_events.get_subscription_count() > 0)):  # a scenario: the
+                # controller places its reference events from the start event (on `events`)
                 time.sleep(0.3)  # let discovery of the return path settle both ways
                 return
             if time.monotonic() - t_log > 5.0:
                 self.outbox.post("info", "waiting for a controller (gap subscriber, coil_current publisher)")
                 t_log = time.monotonic()
             time.sleep(0.02)
+
+    def _hold_sample0(self, timeout_ns: int) -> None:
+        """Lockstep: sample 0 is held until answered (the controller may not be active yet): sent
+        again, the same bytes, so every run starts the same way (the controller answers a repeated
+        stamp with its previous command, without stepping)."""
+        t_log = time.monotonic()
+        while not self._flags[0] and not self._stop.is_set():
+            self.pub_gap.publish(self._gap_buf.buf)
+            self._await_command(0, time.monotonic_ns() + min(timeout_ns, 50_000_000))
+            if time.monotonic() - t_log > 5.0:
+                self.outbox.post("info", "holding sample 0: waiting for the controller to answer")
+                t_log = time.monotonic()
 
     def _warm_up(self, t0: int) -> int:
         """Real time, before sample 0: the ball at rest on the 1 kHz schedule (noise-free, nothing
@@ -48,5 +63,7 @@ class PlantStartup:
             if time.monotonic() - t_log > 5.0:
                 self.outbox.post("info", "warm-up: waiting for the controller to answer")
                 t_log = time.monotonic()
-        dl = ticks.deadline_ns()  # the next slot, at least a period ahead (a late warm-up skips some)
-        return dl + max(0, -(-(time.monotonic_ns() + P - dl) // P)) * P
+        dl = ticks.deadline_ns()  # the next slot, if there is still the lead's time before it
+        late = time.monotonic_ns() + ticks.lead_ns - dl  # a late warm-up skips slots (counted)
+        self.warmup_skipped = -(-late // P) if late > 0 else 0
+        return dl + self.warmup_skipped * P

@@ -14,6 +14,7 @@ class PlantStatus:
         """The whole run's probes, for ``--stats-out`` (gimc bench)."""
         n = self._k + 1
         out = {"published": self.published, "warmup_published": self.warmup_published,
+               "warmup_skipped": self.warmup_skipped,
                "scheduled": n, "stall_skipped_samples": self.ticks.skipped_ns // self.period_ns,
                "published_true_state": -(-self.published // self.v["true_state_every"]),
                "gap_m": self.sim.gap_m, "contact": self.sim.contact, "period_ns": self.period_ns,

@@ -104,7 +104,7 @@ def test_record_30s_run_every_published_sample_in_the_bag(nodes, ros_domain, tmp
     assert [m.data for m in bag.messages[bag.topic("active_controller")]][-2:] in (["K", "SAFE"], ["K"])
     assert bag.counts[bag.topic("/diagnostics")] >= 2 * RUN_S * 0.8  # two nodes at 1 Hz
     span_s = (gs[-1] - gs[0]) * 1e-9  # stamps: the schedule (the warm-up's slots just before sample 0), skips included
-    n_sent = plant_st["published"] + plant_st["warmup_published"]
+    n_sent = plant_st["published"] + plant_st["warmup_published"] + plant_st["warmup_skipped"]
     assert 1 <= plant_st["warmup_published"] < 1000  # until the controller answered: a few samples
     assert math.isclose(span_s, (n_sent - 1 + skipped) * 1e-3, abs_tol=1e-6), (span_s, skipped)
     assert math.isclose((bag.log_ns[bag.topic("gap")][-1] - bag.log_ns[bag.topic("gap")][0]) * 1e-9,

@@ -194,9 +194,16 @@ def test_bad_measurements_are_held_counted_and_reported(nodes, probe):
 
 
 def _busy_cpu_s() -> float:
-    """CPU-seconds the whole machine has been busy (all cores, /proc/stat: not idle, not iowait)."""
-    v = [int(x) for x in open("/proc/stat").readline().split()[1:]]
-    return (sum(v) - v[3] - v[4]) / os.sysconf("SC_CLK_TCK")
+    """CPU-seconds the cores this process may use have been busy (/proc/stat per CPU: user, nice,
+    system, irq, softirq, steal; not idle, iowait, nor guest, which user already counts)."""
+    cpus = {f"cpu{i}" for i in os.sched_getaffinity(0)}
+    busy = 0
+    for line in open("/proc/stat"):
+        f = line.split()
+        if f and f[0] in cpus:
+            v = [int(x) for x in f[1:9]]
+            busy += v[0] + v[1] + v[2] + v[5] + v[6] + v[7]
+    return busy / os.sysconf("SC_CLK_TCK")
 
 
 def _diag_after(probe, node, t_wall):
@@ -255,8 +262,9 @@ def test_overload_on_both_cores_nothing_crashes_misses_counted_loop_recovers(nod
     # the load was real: the machine's cores were busy most of the 5 s (the hogs', or, on a machine
     # already loaded by others, theirs: the hogs then get less, hog_cpu_s is printed); what the
     # loops lost is counted above (at SCHED_FIFO near zero, at normal scheduling hundreds of late ticks)
-    print(f"overload: machine busy {busy_s:.2f} CPU-s of {5.0 * os.cpu_count():.0f}, hogs {hog_cpu_s:.2f} CPU-s")
-    assert busy_s > 0.8 * 5.0 * os.cpu_count(), (busy_s, hog_cpu_s)
+    n_cpu = len(os.sched_getaffinity(0))
+    print(f"overload: cores busy {busy_s:.2f} CPU-s of {5.0 * n_cpu:.0f}, hogs {hog_cpu_s:.2f} CPU-s")
+    assert busy_s > 0.8 * 5.0 * n_cpu, (busy_s, hog_cpu_s)
     # recovered: the last periods run at 1 kHz, answered, nothing new missed, not in the safe state
     # (invariants, not rates near their measured values: a shared VM may still be noisy here)
     dt = (pe["t_sim_s"] - p1["t_sim_s"])

@@ -132,6 +132,9 @@ def report(out: Path, spec, thr: float, duration_s: float, timing: str, live, co
     if not m.get("levitated"):
         print("gimc demo: the ball did not stay levitated (see metrics.json)", file=sys.stderr)
         return 1
+    if any(c not in (0, None) for c in codes):
+        print(f"gimc demo: a node exited with {codes} (plant, controller): see the logs in {out}", file=sys.stderr)
+        return 1
     return 0
 
 

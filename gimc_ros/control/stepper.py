@@ -86,8 +86,9 @@ class GimcStepper:
             raise ValueError("energy_tau_s must be >= dt, gate_s and evidence_hold_s >= 0, gate_step_m > 0")
         self.mode = mode
         self.detector = detector
-        self._switch_kw = dict(switch_kw, **self._thresholds(detector, energy_threshold=energy_threshold,
-                               step_threshold=step_threshold, persistent_threshold=persistent_threshold))
+        self._given = dict(energy_threshold=energy_threshold, step_threshold=step_threshold,
+                           persistent_threshold=persistent_threshold)  # kept across set_detector
+        self._switch_kw = dict(switch_kw, **self._thresholds(detector, **self._given))
         self.switch = Switch(threshold, rule, off_ratio, dwell_s, **self._switch_kw)
         p = d.params
         self.dt = d.dt
@@ -221,11 +222,10 @@ class GimcStepper:
         self.switch = Switch(sw.threshold, rule, sw.off_ratio, sw.dwell_s, **self._switch_kw)
 
     def set_detector(self, detector: str) -> None:
-        """Change the detection statistics (:data:`DETECTORS`; 'combined' with the design's E_th,
-        S_th and J_step); re-arms the switch like :meth:`set_rule`."""
+        """Change the detection statistics (:data:`DETECTORS`; 'combined': E_th, S_th, J_step as built)."""
         if detector not in DETECTORS:
             raise ValueError(f"detector {detector!r} is not one of {DETECTORS}")
-        self._switch_kw.update(self._thresholds(detector))
+        self._switch_kw.update(self._thresholds(detector, **self._given))
         self.detector = detector
         sw = self.switch
         self.switch = Switch(sw.threshold, sw.rule, sw.off_ratio, sw.dwell_s, **self._switch_kw)
