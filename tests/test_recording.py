@@ -88,7 +88,8 @@ def test_record_30s_run_every_published_sample_in_the_bag(nodes, ros_domain, tmp
     gap = bag.values("gap", "range")
     # finite and physical (the ball's excursion after the fault is the detector's business; at
     # normal scheduling it left 5 +- 2 mm in two CI runs: a finding, see the closing note)
-    assert np.all(np.isfinite(gap)) and np.all((gap >= 0.0) & (gap <= 15e-3))
+    # (the sensor's range 0-15 mm, plus its noise: a ball on a stop reads a few um beyond it)
+    assert np.all(np.isfinite(gap)) and np.all((gap >= -50e-6) & (gap <= 15e-3 + 50e-6)), (gap.min(), gap.max())
     gs = bag.stamps_ns("gap")
     assert np.median(np.diff(gs)) == 1_000_000
     cur = np.array([m.effort[0] for m in bag.messages[bag.topic("coil_current")]])
