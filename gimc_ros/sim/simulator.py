@@ -113,13 +113,18 @@ class MaglevSimulator:
 
     # -- sensor -----------------------------------------------------------------------------
     def measure(self) -> float:
-        """Measured gap (m) now: sensor_gain x true gap + sensor_bias_m + white Gaussian noise."""
+        """Measured gap (m) now: sensor_gain x true gap + sensor_bias_m + white Gaussian noise,
+        saturated at the sensor's range [gap_min_m, gap_max_m] (a ball on a stop reads the stop,
+        not the stop minus noise: REP 117 ranges are within [min_range, max_range], and the
+        controller refuses anything outside as a bad measurement)."""
         if self._noise_i == len(self._noise):
             self._noise = self._rng.standard_normal(len(self._noise))
             self._noise_i = 0
         n = self._noise[self._noise_i]
         self._noise_i += 1
-        return self.sensor_gain * self.gap_m + self.sensor_bias_m + self.noise_std_m * float(n)
+        y = self.sensor_gain * self.gap_m + self.sensor_bias_m + self.noise_std_m * float(n)
+        p = self.p
+        return p.gap_min_m if y < p.gap_min_m else (p.gap_max_m if y > p.gap_max_m else y)
 
     # -- actuator ---------------------------------------------------------------------------
     def command(self, current_A: float, latency_s: float = 0.0) -> None:
