@@ -141,7 +141,13 @@ class Probe:
         self.events = []
         self.active = []  # (t_sim at reception, name)
         self.diag = {}  # node -> list of (stamp_s, values)
-        session.subscribe("true_state", self._state)
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import JointState
+
+        # a deep best-effort reader: on a loaded machine this Python executor falls behind the
+        # 1 kHz stream, and the topic table's depth 1 then drops most samples (seen: 9 in 0.3 s)
+        session.node.create_subscription(JointState, "true_state", self._state,
+                                         QoSProfile(depth=2000, reliability=ReliabilityPolicy.BEST_EFFORT))
         session.subscribe("events", self._event)
         session.subscribe("active_controller", self._active)
         session.subscribe("/diagnostics", self._diag)
