@@ -101,24 +101,29 @@ class NodeProcs:
             assert p.poll() is None, f"{w} exited with {p.returncode}:\n{log.read_text()[-3000:]}"
 
     def stop_all(self) -> list:
-        codes = []
-        for _, p, _ in self.procs:
-            if p.poll() is None:
-                try:
-                    os.killpg(p.pid, signal.SIGINT)
-                except ProcessLookupError:
-                    pass
-        for _, p, _ in self.procs:
+        return stop_processes([p for _, p, _ in self.procs])
+
+
+def stop_processes(procs) -> list:
+    """SIGINT to each process group, SIGKILL after 5 s; the exit codes."""
+    for p in procs:
+        if p.poll() is None:
             try:
-                p.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                try:
-                    os.killpg(p.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-                p.wait(timeout=5)
-            codes.append(p.returncode)
-        return codes
+                os.killpg(p.pid, signal.SIGINT)
+            except ProcessLookupError:
+                pass
+    codes = []
+    for p in procs:
+        try:
+            p.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            p.wait(timeout=5)
+        codes.append(p.returncode)
+    return codes
 
 
 @pytest.fixture

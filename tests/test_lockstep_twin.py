@@ -40,9 +40,10 @@ controllers: [GIMC_detector]
 N = 1000  # 1.0 s of samples
 
 
-def _demo(tmp_path, ros_domain, name):
-    case = tmp_path / "twin.yaml"
-    case.write_text(CASE)
+def _demo(tmp_path, ros_domain, name, text=CASE):
+    """``gimc demo --timing lockstep`` on the scenario ``text``; its output folder and stdout."""
+    case = tmp_path / f"{name}.yaml"
+    case.write_text(text)
     out = tmp_path / name
     r = subprocess.run([sys.executable, "-m", "gimc_ros.cli", "demo", "--timing", "lockstep", "--rt-priority", "0",
                         "--scenario-file", str(case), "--out", str(out), "--domain", str(ros_domain)],
@@ -121,13 +122,7 @@ def test_live_switch_back_to_k0_once_the_fault_is_gone(tmp_path, ros_domain):
     switch-on one and no further switching (no chattering)."""
     from gimc_ros.control.detector import HOLD_S
 
-    case = tmp_path / "back.yaml"
-    case.write_text(BACK)
-    out = tmp_path / "back"
-    r = subprocess.run([sys.executable, "-m", "gimc_ros.cli", "demo", "--timing", "lockstep", "--rt-priority", "0",
-                        "--scenario-file", str(case), "--out", str(out), "--domain", str(ros_domain)],
-                       env=node_env(ros_domain), capture_output=True, text=True, timeout=240)
-    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    out, _ = _demo(tmp_path, ros_domain, "back", BACK)
     rows = _rows(out / "trace.csv")
     cols = rows[0].split(",")
     data = np.array([[float(x) if x else np.nan for x in row.split(",")] for row in rows[1:]])

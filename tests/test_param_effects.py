@@ -21,7 +21,6 @@ import functools
 import json
 import math
 import os
-import signal
 import subprocess
 import sys
 import threading
@@ -31,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import stop_processes
 
 ROOT = Path(__file__).resolve().parents[1]
 #: a fixed ROS_DOMAIN_ID of this module's own (no other test file uses 174); it is also locked in
@@ -237,21 +237,7 @@ class Rig:
         return "\n".join(f"--- {w}\n{log.read_text()[-2000:]}" for w, _, log in self.procs)
 
     def close(self):
-        for _, p, _ in self.procs:
-            if p.poll() is None:
-                try:
-                    os.killpg(p.pid, signal.SIGINT)
-                except ProcessLookupError:
-                    pass
-        for _, p, _ in self.procs:
-            try:
-                p.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                try:
-                    os.killpg(p.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-                p.wait(timeout=5)
+        stop_processes([p for _, p, _ in self.procs])
         self.tap.stop()
         self.s.close()
         for k, v in self._env_saved.items():
