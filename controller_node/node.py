@@ -36,7 +36,7 @@ from gimc_ros.ros.diagnostics import Ring
 from gimc_ros.ros.hotpath import HotReader, HotWriter
 from gimc_ros.ros.outbox import Outbox
 from gimc_ros.ros.params import ValidatedLifecycleNode
-from gimc_ros.ros.process import RunProbe, init_rclpy, node_log, parse_node_args, raise_dds_threads, serve
+from gimc_ros.ros.process import RunProbe, has_guard_conditions, init_rclpy, node_log, parse_node_args, raise_dds_threads, serve
 from gimc_ros.ros.qos import DIAG_QOS, EVENTS_QOS, LOOP_READER_QOS, SENSOR_QOS, STATE_QOS
 from gimc_ros.ros.specs import controller_specs
 from gimc_ros.sim.realtime import tune_thread_for_latency
@@ -60,7 +60,8 @@ PROBE_CAPACITY = 600_000  #: --stats-out: 10 min at 1 kHz, preallocated
 
 
 class ControllerNode(ControllerLifecycle, ControllerScenario, ControllerStatus, ValidatedLifecycleNode):
-    def __init__(self, design: GimcDesign | None = None, probe: bool = False, trace_out: str | None = None, **kw):
+    def __init__(self, design: GimcDesign | None = None, probe: bool = False, trace_out: str | None = None,
+                 executor: str = "single", **kw):
         super().__init__("controller", **kw)
         self._declare_specs(controller_specs(load_threshold()))
         v = {n: self.get_parameter(n).value for n in self._specs}
@@ -98,7 +99,7 @@ class ControllerNode(ControllerLifecycle, ControllerScenario, ControllerStatus, 
         self.create_service(Trigger, "~/reset", self._on_reset)
         self.add_post_set_parameters_callback(self._post_set)
         self.create_timer(v["diagnostics_period_s"], self._publish_diagnostics)
-        self.create_timer(0.02, self._drain_outbox)
+        self.outbox.attach_to(self, self._on_transition, poll_s=None if has_guard_conditions(executor) else 0.02)
         self._thread = threading.Thread(target=self._loop, name="controller_loop", daemon=True)
         self._stop = threading.Event()
         self._thread.start()
@@ -182,11 +183,8 @@ class ControllerNode(ControllerLifecycle, ControllerScenario, ControllerStatus, 
             self._active = name
             self.pub_active.publish(String(data=name))
 
-    def _drain_outbox(self) -> None:
-        """Log the hot path's transitions; each also gets a /diagnostics status at once."""
-        self.outbox.drain(self.get_logger(), self._on_transition)
-
     def _on_transition(self, e: dict) -> None:
+        """The hot path's transitions (logged by the outbox): each also gets a /diagnostics status at once."""
         if e.get("kind") == "reference":
             self._reflect_reference(e["value"])
         else:
@@ -365,7 +363,8 @@ def main(argv=None) -> int:
     argv, ours = parse_node_args(argv, "controller_node", "GIMC controller node (one step per sample)")
     stop = init_rclpy(argv)
     try:
-        node = ControllerNode(probe=ours.stats_out is not None, trace_out=ours.trace_out)
+        node = ControllerNode(probe=ours.stats_out is not None, trace_out=ours.trace_out,
+                            executor=ours.executor)
     except Exception as e:  # noqa: BLE001 - bad parameter file etc.
         print(f"controller_node: {e}", flush=True)
         rclpy.shutdown()

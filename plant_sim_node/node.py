@@ -37,7 +37,7 @@ from gimc_ros.ros.diagnostics import Ring
 from gimc_ros.ros.hotpath import HotReader, HotWriter
 from gimc_ros.ros.outbox import Outbox
 from gimc_ros.ros.params import ValidatedNode
-from gimc_ros.ros.process import RunProbe, init_rclpy, node_log, parse_node_args, raise_dds_threads, serve
+from gimc_ros.ros.process import RunProbe, has_guard_conditions, init_rclpy, node_log, parse_node_args, raise_dds_threads, serve
 from gimc_ros.ros.qos import DIAG_QOS, EVENTS_QOS, LOOP_READER_QOS, SENSOR_QOS
 from gimc_ros.ros.specs import plant_specs
 from gimc_ros.sim.realtime import DeadlineSleeper, tune_thread_for_latency
@@ -58,7 +58,8 @@ START_LEAD_S = 0.1  #: lockstep: the start event precedes sample 0 by this much
 
 
 class PlantSimNode(PlantStartup, PlantScenario, PlantStatus, ValidatedNode):
-    def __init__(self, duration_s: float | None = None, probe: bool = False, trace_out: str | None = None, **kw):
+    def __init__(self, duration_s: float | None = None, probe: bool = False, trace_out: str | None = None,
+                 executor: str = "single", **kw):
         super().__init__("plant_sim", **kw)
         self._declare_specs(plant_specs())
         self.schedule = self._load_scenario()
@@ -93,7 +94,7 @@ class PlantSimNode(PlantStartup, PlantScenario, PlantStatus, ValidatedNode):
         self.create_service(Trigger, "~/reset", self._on_reset)
         self.add_post_set_parameters_callback(self._post_set)
         self.create_timer(1.0, self._publish_diagnostics)
-        self.create_timer(0.02, lambda: self.outbox.drain(self.get_logger(), self._event))
+        self.outbox.attach_to(self, self._event, poll_s=None if has_guard_conditions(executor) else 0.02)
         self._last_diag = (time.monotonic_ns(), 0, 0)
         self._thread = threading.Thread(target=self._loop, name="plant_loop", daemon=True)
         self._thread.start()
@@ -366,7 +367,8 @@ def main(argv=None) -> int:
     argv, ours = parse_node_args(argv, "plant_sim_node", "maglev simulator node (1 kHz)")
     stop = init_rclpy(argv)
     try:
-        node = PlantSimNode(duration_s=ours.duration, probe=ours.stats_out is not None, trace_out=ours.trace_out)
+        node = PlantSimNode(duration_s=ours.duration, probe=ours.stats_out is not None, trace_out=ours.trace_out,
+                            executor=ours.executor)
     except Exception as e:  # noqa: BLE001 - bad parameter file etc.
         print(f"plant_sim_node: {e}", flush=True)
         rclpy.shutdown()

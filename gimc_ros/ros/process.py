@@ -72,6 +72,14 @@ def write_stats(path: str, data: dict) -> None:
         json.dump(data, fh)
 
 
+def has_guard_conditions(executor) -> bool:
+    """Whether ``executor`` (an executor or its ``--executor`` name) serves guard conditions:
+    rclpy 7.1.6's EventsExecutor refuses them ("Guard conditions not supported"), so with it the
+    nodes poll their outbox and the stop event instead."""
+    kind = executor if isinstance(executor, str) else type(executor).__name__
+    return kind not in ("events", "EventsExecutor")
+
+
 def make_executor(kind: str):
     if kind == "events":
         from rclpy.experimental import EventsExecutor
@@ -82,13 +90,27 @@ def make_executor(kind: str):
     return SingleThreadedExecutor()
 
 
-def guard_signals(grace_s: float = 5.0) -> threading.Event:
+class StopEvent(threading.Event):
+    """A ``threading.Event`` whose ``set`` also wakes the executor spinning the node
+    (:func:`spin_until_shutdown` attaches a guard condition's trigger), so the executor never
+    polls for it."""
+
+    _wake = None
+
+    def set(self) -> None:
+        super().set()
+        wake = self._wake
+        if wake is not None:
+            wake()
+
+
+def guard_signals(grace_s: float = 5.0) -> StopEvent:
     """Call before rclpy.init. SIGINT/SIGTERM (also when inherited as ignored, as for ``cmd &``
-    in a script) set the returned event; the main loop polls it every 50 ms. The C-level
+    in a script) set the returned event (which wakes the executor). The C-level
     handler also writes to a wake-up pipe read by a watchdog thread, which sees the signal even
     if the main thread were stuck in the executor's C++ code: 1 s later it shuts rclpy down
     (that wakes any executor), after ``grace_s`` it exits hard (exit code 1)."""
-    stop = threading.Event()
+    stop = StopEvent()
     r, w = os.pipe()
     os.set_blocking(w, False)
 
@@ -138,7 +160,7 @@ def raise_dds_threads(priority: int, log) -> int:
     return n
 
 
-def init_rclpy(argv) -> threading.Event:
+def init_rclpy(argv) -> StopEvent:
     """guard_signals + rclpy.init without rclpy's own signal handlers."""
     from rclpy.signals import SignalHandlerOptions
 
@@ -152,6 +174,10 @@ def spin_until_shutdown(node: Node, executor, stop: threading.Event, on_stop=Non
     until ``stop`` (see :func:`guard_signals`) or rclpy shutdown; then tear down cleanly."""
     from rclpy.executors import ExternalShutdownException
 
+    timeout_s = 0.05  # EventsExecutor: stop is polled
+    if has_guard_conditions(executor) and isinstance(stop, StopEvent):
+        stop._wake = node.create_guard_condition(lambda: None).trigger
+        timeout_s = 1.0  # woken by work or by stop.set(): it never polls
     executor.add_node(node)
     # Start-up garbage goes to the permanent generation and the cyclic collector is off while the
     # loop runs: a collection would stall the 1 kHz path for milliseconds. The hot paths create
@@ -162,7 +188,7 @@ def spin_until_shutdown(node: Node, executor, stop: threading.Event, on_stop=Non
     gc.disable()
     try:
         while not stop.is_set() and rclpy.ok():
-            executor.spin_once(timeout_sec=0.05)
+            executor.spin_once(timeout_sec=timeout_s)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
