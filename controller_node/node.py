@@ -131,6 +131,7 @@ class ControllerNode(ControllerLifecycle, ControllerScenario, ControllerStatus, 
         self._ref_next = NEVER  # stamp of the next one
         self._stamp_shift_ns = 0  # the plant's stall skips so far: stamps moved on, samples did not
         self.late_samples = 0  # measurements that started an evidence hold
+        self.own_stalls = 0  # waits that returned > stale_after_s late (this process was frozen)
 
     # ---------------------------------------------------------------- executor side
     def _post_set(self, params) -> None:
@@ -177,6 +178,12 @@ class ControllerNode(ControllerLifecycle, ControllerScenario, ControllerStatus, 
                 self._stamp_shift_ns += int(round(skipped_s * 1e9))
             except (ValueError, KeyError, TypeError):
                 self._plant_stall_n = 1
+        elif '"late_command"' in msg.data:  # a command reached the plant late: its transient is not evidence
+            try:
+                n = max(1, int(float(json.loads(msg.data)["late_s"]) / TS_S))
+            except (ValueError, KeyError, TypeError):
+                n = 1
+            self._plant_stall_n = max(self._plant_stall_n, n)
 
     def _publish_active(self, name: str) -> None:
         if name != self._active:
@@ -214,9 +221,11 @@ class ControllerNode(ControllerLifecycle, ControllerScenario, ControllerStatus, 
     def _run(self) -> None:
         tune_thread_for_latency(self.v["rt_priority"], node_log(self))
         raise_dds_threads(self.v["rt_priority"], node_log(self))
-        wait, take = self.sub_gap.wait_ns, self.sub_gap.take
+        wait, take, mono = self.sub_gap.wait_ns, self.sub_gap.take, time.monotonic_ns
         half_stale = self.stale_ns // 2
+        overslept = half_stale + self.stale_ns  # a wait this long: this process itself stalled
         while not self._stop.is_set():
+            t_wait = mono()
             wait(half_stale)
             b = take()
             if not self._commanding:  # unconfigured or inactive: measurements are dropped
@@ -224,7 +233,13 @@ class ControllerNode(ControllerLifecycle, ControllerScenario, ControllerStatus, 
                     b = take()
                 continue
             if b is None:
-                self._watchdog(time.monotonic_ns())
+                now = mono()
+                if now - t_wait > overslept and self._last_rx_mono:
+                    # the host froze us (a VM pause freezes the plant too): silence we slept
+                    # through is not the peer's; it gets the full timeouts from now
+                    self._last_rx_mono = now
+                    self.own_stalls += 1
+                self._watchdog(now)
                 continue
             while b is not None and self._commanding:
                 self._on_gap(b)

@@ -35,7 +35,8 @@ class ControllerStatus:
             "active_controller": self._active, "mode": st.mode, "rule": st.switch.rule,
             "threshold": st.threshold, "reference_m": self.reference_m,
             "detector": st.detector, "energy": st.result.energy, "energy_threshold": st.energy_threshold,
-            "evidence_holds": st.evidence_holds, "late_samples": self.late_samples, "last_cause": st.last_cause,
+            "evidence_holds": st.evidence_holds, "late_samples": self.late_samples, "own_stalls": self.own_stalls,
+            "last_cause": st.last_cause,
             "stale": self.stale, "stale_events": self.stale_events,
             "lost_peer": self.lost, "lost_peer_events": self.lost_events,
         }

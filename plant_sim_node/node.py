@@ -32,6 +32,7 @@ from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
 from gimc_ros.control.plant import NOMINAL, TS_S
+from gimc_ros.control.stepper import LATE_COMMAND_S
 from gimc_ros.ros.cdr import RangePacker, StatePacker, unpack_command
 from gimc_ros.ros.diagnostics import Ring
 from gimc_ros.ros.hotpath import HotReader, HotWriter
@@ -55,6 +56,7 @@ RUNTIME = ("mass_kg", "delay_s", "noise_std_m", "force_disturbance_N", "sensor_g
            "coil_gain")
 NS = 1_000_000_000
 START_LEAD_S = 0.1  #: lockstep: the start event precedes sample 0 by this much
+LATE_EVERY = 10  #: late_command events: at most one per this many samples (the largest since the last)
 
 
 class PlantSimNode(PlantStartup, PlantScenario, PlantStatus, ValidatedNode):
@@ -132,6 +134,10 @@ class PlantSimNode(PlantStartup, PlantScenario, PlantStatus, ValidatedNode):
         self._state_due = False
         self._state_every = self.v["true_state_every"]
         self._sent_ns = 0
+        self.late_commands = 0  # answers whose transport exceeded LATE_COMMAND_S (real time)
+        self._late_ns = int(LATE_COMMAND_S / TS_S * self.period_ns)
+        self._late_max = 0  # the latest late transport not yet announced, ns
+        self._late_post_k = -LATE_EVERY
 
     # ---------------------------------------------------------------- executor side
     def _post_set(self, params) -> None:
@@ -209,6 +215,8 @@ class PlantSimNode(PlantStartup, PlantScenario, PlantStatus, ValidatedNode):
             else:
                 self._await_command(k, self.ticks.deadline_ns(k + 1) - self.ticks.lead_ns)
                 self._publish_state()
+                if self._late_max and k - self._late_post_k >= LATE_EVERY:
+                    self._announce_late(k)
                 sleeper.sleep_until_ns(self.ticks.deadline_ns(k + 1) - self.ticks.lead_ns)
             self.ticks.advance()
             if self.n_samples is not None and self.ticks.k >= self.n_samples:
@@ -266,6 +274,14 @@ class PlantSimNode(PlantStartup, PlantScenario, PlantStatus, ValidatedNode):
             self.late_ticks += 1
         if late > self.max_lateness_ns:
             self.max_lateness_ns, self.max_lateness_k = late, k
+
+    def _announce_late(self, k: int) -> None:
+        """Rare (at most every LATE_EVERY samples): a command came late (transport only, not the
+        injected delay): the controller holds its evidence over the transient (issue 12)."""
+        late_s = self._late_max * 1e-9 * self._sim_per_wall
+        self._late_max = 0
+        self._late_post_k = k
+        self.outbox.post("info", None, {"kind": "late_command", "t_s": self.sim.t_s, "late_s": late_s})
 
     def _publish(self, k: int, gap: float) -> None:
         """Once per sample: gap (and true_state every N) as serialised CDR; nothing allocated."""
@@ -342,7 +358,11 @@ class PlantSimNode(PlantStartup, PlantScenario, PlantStatus, ValidatedNode):
         else:
             lat = (now - (t0 + self.sim.sample * P)) * 1e-9 * self._sim_per_wall
             self.sim.command(current, lat if lat > 0.0 else 0.0)
-            self._lat.put(now - (t0 + j * P))
+            transport = now - (t0 + j * P)
+            self._lat.put(transport)
+            if transport > self._late_ns and first:
+                self.late_commands += 1
+                self._late_max = max(self._late_max, transport)
             if first and self.probe:
                 self.probe["lat"].put(j, now - (t0 + j * P))
                 if j == k:

@@ -29,6 +29,7 @@ class PlantStatus:
         sim = self.sim
         d = {"published": self.published, "commands": self.commands, "answered": self.answered,
              "unmatched": self.unmatched, "timeouts": self.timeouts, "late_ticks": self.late_ticks,
+             "late_commands": self.late_commands,
              "stall_skips": self.ticks.skips, "stall_skipped_ms": self.ticks.skipped_ns * 1e-6,
              "max_tick_lateness_us": self.max_lateness_ns * 1e-3, "max_tick_lateness_sample": self.max_lateness_k,
              "t_sim_s": sim.t_s, "gap_m": sim.gap_m, "contact": sim.contact or "none",

@@ -142,6 +142,72 @@ def test_lost_controller_plant_reports_drop_reset_and_new_controller_catches(nod
     print(f"ball on a stop {fall_s * 1e3:.0f} ms after the controller died")
 
 
+def test_host_freeze_of_both_nodes_is_not_a_lost_peer(nodes, probe):
+    """A VM pause freezes both processes (seen: 333 ms every few minutes in a soak). The controller,
+    resumed first, must not read the silence it slept through as a lost plant (coil off, the ball
+    dropped: 2 drops in a 600 s soak before the fix); the plant resumed 20 ms later gets the full
+    timeouts. Fails on a controller whose watchdog counts its own stall as the peer's silence."""
+    plant = nodes.start("plant", *REALTIME)
+    ctl = nodes.start("controller")
+    probe.wait_sim(1.5, timeout=60, procs=nodes)
+    _wait_levitated(probe, nodes)
+    n_active = len(_active_names(probe))
+    os.killpg(plant.pid, signal.SIGSTOP)
+    os.killpg(ctl.pid, signal.SIGSTOP)
+    time.sleep(0.4)
+    os.killpg(ctl.pid, signal.SIGCONT)
+    time.sleep(0.02)
+    os.killpg(plant.pid, signal.SIGCONT)
+    t_back = probe.t_sim
+    _wait(lambda: probe.t_sim > t_back + 1.0, 20.0, "1 s of simulation after the freeze")
+    nodes.alive()
+    _, d = last_diag(probe, "/controller", "own_stalls")
+    _wait(lambda: last_diag(probe, "/controller", "own_stalls")[1]["own_stalls"] >= 1, 5.0, "own_stalls on /diagnostics")
+    _, d = last_diag(probe, "/controller", "own_stalls")
+    assert d["lost_peer_events"] == 0 and "SAFE" not in _active_names(probe)[n_active:], d
+    assert not probe.contacts(), probe.contacts()
+
+
+def test_late_command_event_holds_the_controllers_evidence(nodes, probe):
+    """The plant announces late commands (``late_command``); the controller then holds its
+    evidence. Part 1: commands made late by stopping the controller for 30 ms are counted and
+    announced by the plant. Part 2: a late_command event of 1.5 s holds a real fault's switch
+    (the 1.5 ms delay, which switches in ~0.1 s) until the hold is over, and the fault still
+    switches after it. Fails if the plant does not announce, or the controller ignores it."""
+    from std_msgs.msg import String
+
+    from gimc_ros.ros.qos import EVENTS_QOS
+
+    nodes.start("plant", *REALTIME)
+    ctl = nodes.start("controller")
+    probe.wait_sim(1.5, timeout=60, procs=nodes)
+    _wait_levitated(probe, nodes)
+    os.killpg(ctl.pid, signal.SIGSTOP)
+    time.sleep(0.03)
+    os.killpg(ctl.pid, signal.SIGCONT)
+
+    def announced():
+        with probe.lock:
+            return [e for e in probe.events if e.get("kind") == "late_command"]
+
+    late = _wait(announced, 5.0, "a late_command event from the plant")
+    assert late[0]["late_s"] > 3e-3, late
+    _wait(lambda: last_diag(probe, "/plant_sim", "late_commands")[1]["late_commands"] >= 1, 5.0, "late_commands")
+    time.sleep(1.0)  # the stop's own hold (0.2 s + the stall) is over
+    pub = probe.s.node.create_publisher(String, "events", EVENTS_QOS)
+    probe.s.wait_for(lambda: pub.get_subscription_count() >= 2, 5.0)  # the controller's and the probe's
+    n_active = len(_active_names(probe))
+    pub.publish(String(data='{"kind": "late_command", "t_s": 0.0, "late_s": 1.5}'))
+    t_event = probe.t_sim
+    ok, why = probe.s.set_param("/plant_sim", "delay_s", 0.0015)
+    assert ok, why
+    _wait(lambda: "K" in _active_names(probe)[n_active:], 10.0, "the switch to K after the hold")
+    with probe.lock:
+        t_switch = next(t for t, n in probe.active[n_active:] if n == "K")
+    # the hold: 1.5 s + evidence_hold_s 0.2 s from the event's arrival; without it, ~0.1 s
+    assert t_switch - t_event > 1.0, (t_event, t_switch)
+
+
 def test_bad_measurements_are_held_counted_and_reported(nodes, probe):
     """NaN, +/-inf and impossible gaps published on `gap` (by this test, no plant): the
     controller answers each with exactly its previous command, counts them and reports WARN."""

@@ -30,6 +30,12 @@ DETECTORS = ("combined", "residual")
 #: evidence hold after the loop itself was late (``GimcStepper.hold_evidence``), s: chosen by
 #: ``gimc study stall`` (docs/detection.md)
 EVIDENCE_HOLD_S = 0.2
+#: a command whose transport (sample instant -> taken by the plant, the injected ``delay_s`` not
+#: included) took longer than this is a late loop, not a plant change: the plant announces it (a
+#: ``late_command`` event) and the controller holds its evidence. 3 ms: over 16 jittered 30-s
+#: runs at rest (LIVE_JITTER, seeds 11-26) 0 exceed a threshold with 7.8 % of the samples held;
+#: 2 ms held 38.7 %, 5 ms left one run over E_th (docs/detection.md)
+LATE_COMMAND_S = 3e-3
 
 
 class StepResult:

@@ -39,7 +39,7 @@ TOPICS = {t.name: t for t in (
     Topic("true_state", "sensor_msgs/msg/JointState", "sensor", "plant_sim", "every `true_state_every`",
           "true gap `position[0]` (m), rate `velocity[0]` (m/s), applied current `effort[0]` (A)"),
     Topic("events", "std_msgs/msg/String", "events", "plant_sim", "on event",
-          "JSON: start, param, reset, stall, touch, drop, release"),
+          "JSON: start, param, reset, stall, late_command, touch, drop, release"),
     Topic("active_controller", "std_msgs/msg/String", "state", "controller", "on change",
           "'K0', 'K', 'K0->K' / 'K->K0' while ramping, 'SAFE' (lost peer: coil off)"),
     Topic("/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", "diag", "both", "1 Hz and on change",
