@@ -161,11 +161,11 @@ def test_host_freeze_of_both_nodes_is_not_a_lost_peer(nodes, probe):
     t_back = probe.t_sim
     _wait(lambda: probe.t_sim > t_back + 1.0, 20.0, "1 s of simulation after the freeze")
     nodes.alive()
-    _, d = last_diag(probe, "/controller", "own_stalls")
-    _wait(lambda: last_diag(probe, "/controller", "own_stalls")[1]["own_stalls"] >= 1, 5.0, "own_stalls on /diagnostics")
+    time.sleep(1.2)  # a /diagnostics period: the status after the freeze
     _, d = last_diag(probe, "/controller", "own_stalls")
     assert d["lost_peer_events"] == 0 and "SAFE" not in _active_names(probe)[n_active:], d
     assert not probe.contacts(), probe.contacts()
+    assert d["own_stalls"] >= 1, d  # and it knew why the measurements paused
 
 
 def test_late_command_event_holds_the_controllers_evidence(nodes, probe):
