@@ -9,9 +9,9 @@ import pytest
 
 from gimc_ros.control.design import GimcDesign, load_detector_thresholds, load_latency_budget, load_threshold
 from gimc_ros.control.detector import CAUSES, Switch
-from gimc_ros.control.stepper import EVIDENCE_HOLD_S, GimcStepper
+from gimc_ros.control.stepper import EVIDENCE_HOLD_MAX_S, EVIDENCE_HOLD_S, EVIDENCE_OPEN_S, LATE_COMMAND_S, GimcStepper
 from gimc_ros.experiments.calibration import DETECTOR_PROFILES, calibrate_detector, nominal_detector_run, persistent_statistic
-from gimc_ros.sim.closedloop import LEGACY, LIVE_JITTER, Scenario, metrics, simulate
+from gimc_ros.sim.closedloop import LATE_NOTICE_S, LEGACY, LIVE_JITTER, Scenario, late_notices, metrics, simulate
 
 
 @pytest.fixture(scope="module")
@@ -183,6 +183,44 @@ def test_hold_evidence_window_and_energy_freeze(design):
     assert all(held[:n]) and not any(held[n:]) and not any(on[:n])
     assert st.energy > e0 and any(on[n:])  # after the hold the wobble counts again
     assert st.last_cause in ("residual", "energy") and st.last_cause_t_s >= n * st.dt
+
+
+def test_a_storm_of_holds_never_blinds_the_detector_for_long(design):
+    """A loop late at every sample (hold_evidence each step) holds at most EVIDENCE_HOLD_MAX_S, then
+    evidence counts for EVIDENCE_OPEN_S: a wobble (a fault) is seen within one cap + open window.
+    Fails if the hold can be extended without bound (the detector blind while the host is loaded)."""
+    st = GimcStepper(design, load_threshold())
+    for _ in range(600):
+        st.step(5e-3)
+    cap, opn = int(round(EVIDENCE_HOLD_MAX_S / st.dt)), int(round(EVIDENCE_OPEN_S / st.dt))
+    held, on = [], []
+    for k in range(2 * (cap + opn)):
+        st.hold_evidence(3)
+        res = st.step(5e-3 + 1e-4 * (k % 2))
+        held.append(res.held)
+        on.append(res.switch_on)
+    assert all(held[:cap]) and not any(on[:cap])
+    assert not held[cap] and any(on[cap:cap + opn])  # the capped hold ends; the wobble switches
+    assert sum(held) <= 2 * cap
+
+
+def test_late_notices_model_the_plants_late_command_events():
+    """A command 10 ms late at sample 100 reaches the controller as a hold of 10 samples at the
+    first sample LATE_NOTICE_S after its arrival; one under LATE_COMMAND_S is no notice."""
+    tr = np.full(1000, 0.3e-3)
+    tr[100] = 10e-3
+    tr[200] = LATE_COMMAND_S * 0.9
+    assert late_notices(tr, 1000) == {int(round(100 + (10e-3 + LATE_NOTICE_S) / 1e-3)): 10}
+
+
+def test_the_late_command_hold_removes_the_jitter_false_alarm_offline(design):
+    """Seed 20 of LIVE_JITTER at rest for 30 s is the one of 16 such runs whose late commands lift
+    e to 5.3 E_th (a switch on the nominal plant); with the plant's late-command notices held
+    (hold_on_late, as the live nodes do) it stays on K0. Fails without the hold's model."""
+    sc = Scenario("rest", "", 30.0, None, [], 0.0)
+    kw = dict(seed=20, jitter=LIVE_JITTER)
+    assert simulate(design, "GIMC_detector", sc, load_threshold(), **kw).switch.any()
+    assert not simulate(design, "GIMC_detector", sc, load_threshold(), hold_on_late=True, **kw).switch.any()
 
 
 @pytest.mark.parametrize("mass", [0.4, 0.375])

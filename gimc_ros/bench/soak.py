@@ -97,8 +97,11 @@ def _counts(diag: dict, events: list) -> dict:
     c, p = diag.get("/controller", {}), diag.get("/plant_sim", {})
     return {"switches": int(c.get("switches", -1)), "stale_events": int(c.get("stale_events", -1)),
             "lost_peer_events": int(c.get("lost_peer_events", -1)), "missed_samples": int(c.get("missed_samples", -1)),
-            "evidence_holds": int(c.get("evidence_holds", -1)), "contacts": [e for e in events if e.get("kind") in ("touch", "drop")],
+            "evidence_holds": int(c.get("evidence_holds", -1)),
+            "held_fraction": float(c.get("held_samples", 0)) / max(1.0, float(c.get("received", 1))), "contacts": [e for e in events if e.get("kind") in ("touch", "drop")],
             "plant_stalls": sum(1 for e in events if e.get("kind") == "stall"),
+            "late_command_events": sum(1 for e in events if e.get("kind") == "late_command"),
+            "late_commands": int(p.get("late_commands", -1)), "own_stalls": int(c.get("own_stalls", -1)),
             "plant_max_tick_lateness_ms": p.get("max_tick_lateness_us", float("nan")) * 1e-3,
             "received": int(c.get("received", 0))}
 

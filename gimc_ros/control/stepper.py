@@ -36,6 +36,12 @@ EVIDENCE_HOLD_S = 0.2
 #: runs at rest (LIVE_JITTER, seeds 11-26) 0 exceed a threshold with 7.8 % of the samples held;
 #: 2 ms held 38.7 %, 5 ms left one run over E_th (docs/detection.md)
 LATE_COMMAND_S = 3e-3
+#: the detector is never blind for long: a hold (extended by late samples in a row) ends after
+#: EVIDENCE_HOLD_MAX_S, and for EVIDENCE_OPEN_S after such a capped hold nothing holds, so on a
+#: loop that is late all the time (a loaded host) a fault is still seen within about 1.3 s, and
+#: the statistics may switch to K, the robust controller (docs/detection.md)
+EVIDENCE_HOLD_MAX_S = 1.0
+EVIDENCE_OPEN_S = 0.3
 
 
 class StepResult:
@@ -102,6 +108,8 @@ class GimcStepper:
         self._a_s, self._clip_s = d.dt / PERSIST_TAU_S, PERSIST_CLIP_M2  # the persistent statistic s
         self._gate_n = int(round(gate_s / d.dt))
         self._hold_n = int(round(evidence_hold_s / d.dt))
+        self._hold_max_n = int(round(EVIDENCE_HOLD_MAX_S / d.dt))
+        self._open_n = int(round(EVIDENCE_OPEN_S / d.dt))
         self.gate_step_m = float(gate_step_m)
         self.ramp_s = ramp_s
         self.switch_init = switch_init
@@ -130,6 +138,7 @@ class GimcStepper:
         self.bad_measurements = 0
         self.saturated = 0
         self.evidence_holds = 0  #: calls of hold_evidence that started or extended a hold
+        self.held_samples = 0  #: steps taken during an evidence hold (its share of the run: held_samples / k)
         self.reset()
 
     # ----------------------------------------------------------------------------------------
@@ -144,20 +153,31 @@ class GimcStepper:
         self._ref_prev = 0.0
         self._gate_until_k = 0
         self._hold_until_k = 0
+        self._hold_start_k = 0
+        self._open_until_k = 0
         self.result.current_A = self.current_op_A
         self.result.switch_on = False
 
     def hold_evidence(self, n_samples: int) -> None:
         """Once per sample at most, when the loop itself was late (``n_samples`` missed or late samples, a
-        stall event). For the next ``evidence_hold_s`` plus ``n_samples`` samples neither
+        stall event, a late command). For the next ``evidence_hold_s`` plus ``n_samples`` samples neither
         statistic can switch q on, the energy is frozen and a switch-back waits (the states,
-        the observer, H and Q keep running). Extends a running hold; n_samples <= 0: nothing.
-        Scalar, allocates nothing."""
-        if n_samples > 0:
-            until = self.k + self._hold_n + n_samples
-            if until > self._hold_until_k:
-                self._hold_until_k = until
-                self.evidence_holds += 1
+        the observer, H and Q keep running). Extends a running hold, but never beyond
+        EVIDENCE_HOLD_MAX_S from its start; after a hold so capped, requests are ignored for
+        EVIDENCE_OPEN_S. n_samples <= 0: nothing. Scalar, allocates nothing."""
+        k = self.k
+        if n_samples <= 0 or k < self._open_until_k:
+            return
+        if k >= self._hold_until_k:  # a new hold
+            self._hold_start_k = k
+        until = k + self._hold_n + n_samples
+        cap = self._hold_start_k + self._hold_max_n
+        if until >= cap:
+            until = cap
+            self._open_until_k = cap + self._open_n
+        if until > self._hold_until_k:
+            self._hold_until_k = until
+            self.evidence_holds += 1
 
     @property
     def held(self) -> bool:
@@ -296,6 +316,8 @@ class GimcStepper:
             self._gate_until_k = k + self._gate_n
         gated = k < self._gate_until_k
         held = k < self._hold_until_k
+        if held:
+            self.held_samples += 1
         armed = k >= self._arm_k
         e, s = self.energy, self.slow  # the energy and the persistent statistic s
         if armed and not gated and not held:
