@@ -29,6 +29,8 @@ class ControllerLifecycle:
             self.design = self.stepper = None
             return TransitionCallbackReturn.FAILURE
         st = self.stepper
+        if self.native is not None:
+            self.native.load_stepper(st)  # not commanding: the loop reads none of it meanwhile
         self.get_logger().info(f"configured: threshold={st.threshold:.3e} m, mode={st.mode}, rule={st.switch.rule}, "
                                f"ramp_s={st.ramp_s}, switch_init={st.switch_init}")
         return TransitionCallbackReturn.SUCCESS
@@ -43,6 +45,8 @@ class ControllerLifecycle:
         self._active = None
         self._publish_active("K0")
         self._commanding = True
+        if self.native is not None:
+            self._native_post(("activate", 0, 0))  # fresh states there too, then commanding
         self.get_logger().info("activated: commanding the coil")
         return TransitionCallbackReturn.SUCCESS
 
@@ -54,6 +58,8 @@ class ControllerLifecycle:
         return TransitionCallbackReturn.SUCCESS
 
     def on_cleanup(self, state: State) -> TransitionCallbackReturn:
+        if self.native is not None:
+            self.native.lib.gh_unload(self.native.h)
         self.design = self.stepper = None
         return TransitionCallbackReturn.SUCCESS
 
@@ -64,7 +70,10 @@ class ControllerLifecycle:
         return TransitionCallbackReturn.SUCCESS
 
     def _coil_off(self) -> None:
-        s, ns = divmod(time.time_ns(), NS)  # answers no sample
-        self.pub_cmd.publish(self._cmd_buf.pack(s, ns, float(NOMINAL.current_min_A)))
+        if self.native is not None:  # the loop owns the command publisher: it stops, then turns the coil off
+            self._native_post(("commanding", 0, 0), ("coil_off", 0, 0))
+        else:
+            s, ns = divmod(time.time_ns(), NS)  # answers no sample
+            self.pub_cmd.publish(self._cmd_buf.pack(s, ns, float(NOMINAL.current_min_A)))
         self._active = None
         self._publish_active("SAFE")

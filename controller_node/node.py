@@ -18,7 +18,6 @@ coil to its safe state (off) and stops commanding, *cleanup* drops the design. W
 """
 from __future__ import annotations
 
-import json
 import sys
 import threading
 import time
@@ -44,8 +43,11 @@ from gimc_ros.sim.schedule import NEVER
 from gimc_ros.sim.trace import CONTROLLER_COLUMNS, SampleTrace
 
 from .lifecycle import ControllerLifecycle
+from .native_path import ControllerNativePath
+from .plant_events import ControllerPlantEvents
 from .scenario import ControllerScenario
 from .status import ControllerStatus
+from .transitions import ControllerTransitions
 
 TS_NS = int(round(TS_S * 1e9))
 RING = 4096
@@ -59,7 +61,8 @@ NS = 1_000_000_000
 PROBE_CAPACITY = 600_000  #: --stats-out: 10 min at 1 kHz, preallocated
 
 
-class ControllerNode(ControllerLifecycle, ControllerScenario, ControllerStatus, ValidatedLifecycleNode):
+class ControllerNode(ControllerLifecycle, ControllerScenario, ControllerStatus, ControllerTransitions,
+                     ControllerNativePath, ControllerPlantEvents, ValidatedLifecycleNode):
     def __init__(self, design: GimcDesign | None = None, probe: bool = False, trace_out: str | None = None,
                  executor: str = "single", **kw):
         super().__init__("controller", **kw)
@@ -100,8 +103,9 @@ class ControllerNode(ControllerLifecycle, ControllerScenario, ControllerStatus, 
         self.add_post_set_parameters_callback(self._post_set)
         self.create_timer(v["diagnostics_period_s"], self._publish_diagnostics)
         self.outbox.attach_to(self, self._on_transition, poll_s=None if has_guard_conditions(executor) else 0.02)
-        self._thread = threading.Thread(target=self._loop, name="controller_loop", daemon=True)
         self._stop = threading.Event()
+        self._init_native(PROBE_CAPACITY)
+        self._thread = threading.Thread(target=self._loop, name="controller_loop", daemon=True)
         self._thread.start()
 
     def _init_state(self) -> None:
@@ -140,7 +144,10 @@ class ControllerNode(ControllerLifecycle, ControllerScenario, ControllerStatus, 
             return
         for p in params:
             n, v = p.name, p.value
-            if n == "threshold":
+            if n == "reference_m" and self.native is not None:
+                self.reference_m = v
+                self._native_post(("reference", v, 0))
+            elif n == "threshold":
                 st.threshold = v
             elif n == "mode":
                 st.set_mode(v)
@@ -156,34 +163,19 @@ class ControllerNode(ControllerLifecycle, ControllerScenario, ControllerStatus, 
                 st.ramp_s = v
             else:
                 continue
-            self.get_logger().info(f"{n} -> {v!r} from sample {st.k} (t = {st.k * st.dt:.4f} s)")
+            if self.native is not None and n != "reference_m":
+                self.native.sync(st, reset_switch=n in ("rule", "detector"))
+            k = int(self.native.stats().get("k", 0)) if self.native is not None else st.k
+            self.get_logger().info(f"{n} -> {v!r} from sample {k} (t = {k * st.dt:.4f} s)")
 
     def _on_reset(self, request, response):
-        self._reset_requested = True  # done by the loop before its next step
+        if self.native is not None:
+            self._native_post(("reset", 0, 0))
+        else:
+            self._reset_requested = True  # done by the loop before its next step
         response.success = True
         response.message = "controller states zeroed, switch re-armed"
         return response
-
-    def _on_plant_event(self, msg: String) -> None:
-        # the plant's latched 'start' event says how it keeps time: in lockstep the pace of the
-        # measurements is the machine's, not the wall clock's, so silence is not a lost peer
-        if '"start"' in msg.data:
-            self.plant_lockstep = '"lockstep"' in msg.data
-            if self._ref_events:
-                self._schedule_reference(msg.data)
-        elif '"stall"' in msg.data:  # the plant's own process stalled: the next samples are suspect
-            try:
-                skipped_s = float(json.loads(msg.data)["skipped_s"])
-                self._plant_stall_n = max(1, int(round(skipped_s / TS_S)))
-                self._stamp_shift_ns += int(round(skipped_s * 1e9))
-            except (ValueError, KeyError, TypeError):
-                self._plant_stall_n = 1
-        elif '"late_command"' in msg.data:  # a command reached the plant late: its transient is not evidence
-            try:
-                n = max(1, int(float(json.loads(msg.data)["late_s"]) / TS_S))
-            except (ValueError, KeyError, TypeError):
-                n = 1
-            self._plant_stall_n = max(self._plant_stall_n, n)
 
     def _publish_active(self, name: str) -> None:
         if name != self._active:
@@ -221,6 +213,8 @@ class ControllerNode(ControllerLifecycle, ControllerScenario, ControllerStatus, 
     def _run(self) -> None:
         tune_thread_for_latency(self.v["rt_priority"], node_log(self))
         raise_dds_threads(self.v["rt_priority"], node_log(self))
+        if self.native is not None:
+            return self._run_native()
         wait, take, mono = self.sub_gap.wait_ns, self.sub_gap.take, time.monotonic_ns
         half_stale = self.stale_ns // 2
         overslept = half_stale + self.stale_ns  # a wait this long: this process itself stalled
@@ -253,8 +247,7 @@ class ControllerNode(ControllerLifecycle, ControllerScenario, ControllerStatus, 
         if not self.stale and quiet > self.stale_ns:
             self.stale = True
             self.stale_events += 1
-            self.outbox.post("warning", f"no measurement for {quiet * 1e-6:.1f} ms: measurements stale "
-                             f"(coil off after {self.lost_timeout_ns * 1e-6:.0f} ms)", {"kind": "stale"})
+            self._post_stale(quiet)
         if quiet > self.lost_timeout_ns:
             # safe state: coil off (the ball drops onto its support, harmless), nothing integrates
             self.lost = True
@@ -262,7 +255,7 @@ class ControllerNode(ControllerLifecycle, ControllerScenario, ControllerStatus, 
             s, ns = divmod(time.time_ns(), NS)  # answers no sample
             self.pub_cmd.publish(self._cmd_buf.pack(s, ns, float(NOMINAL.current_min_A)))
             self._sync_active()
-            self.outbox.post("error", f"no measurement for {quiet * 1e-6:.1f} ms: lost peer, coil off", {"kind": "lost"})
+            self._post_lost(quiet)
 
     def _on_gap(self, b: bytes) -> None:
         """Once per sample: unpack, step, publish the command, then the monitoring streams."""
@@ -275,7 +268,7 @@ class ControllerNode(ControllerLifecycle, ControllerScenario, ControllerStatus, 
             self._reset_requested = False
             self.stepper.reset()
             self._switch_on = False
-            self.outbox.post("info", "reset: controller states zeroed, switch re-armed", {"kind": "reset"})
+            self._post_reset()
         sec, nsec, gap = unpack_range(b)
         sns = sec * NS + nsec
         if sns == self._last_stamp:  # the same sample again (lockstep re-sends an unanswered one)
@@ -350,26 +343,29 @@ class ControllerNode(ControllerLifecycle, ControllerScenario, ControllerStatus, 
         self.switches += 1
         self.last_switch_stamp_ns = sns
         st = self.stepper
-        what = "switch on: q = Q f applied (K)" if res.switch_on else "switch off: back to K0"
-        self.outbox.post("info", f"{what} at t = {st.k * st.dt:.3f} s, cause {st.last_cause}: |r| = "
-                         f"{st.last_cause_abs_r:.3e} m (J_th {st.threshold:.3e}), energy = {st.last_cause_energy:.3e} "
-                         f"m^2 (E_th {st.energy_threshold:.3e})", {"kind": "switch"})
+        self._post_switch(res.switch_on, st.k * st.dt, st.last_cause, st.last_cause_abs_r, st.threshold,
+                          st.last_cause_energy, st.energy_threshold)
 
     def _back(self, now: int) -> None:
         """Measurements again after a stale period (a lost peer re-initialises the states)."""
         self.stale = False
-        if self.lost:
+        was_lost = self.lost
+        if was_lost:
             self.lost = False
             self.stepper.reset()  # fresh states: no integrator kick from before the outage
             self._switch_on = False
             self._last_stamp = 0
-            self.outbox.post("warning", "measurements are back: controller states re-initialised", {"kind": "back"})
-        else:
-            self.outbox.post("info", "measurements are back", {"kind": "back"})
+        self._post_back(was_lost)
 
     def stop(self) -> None:
         self._stop.set()
+        if self.native is not None:
+            self.native.stop()
         self._thread.join(timeout=2.0)
+        if self.native is not None:
+            self._pull_native()
+            if not self._thread.is_alive():
+                self.native.close()  # its wait set and guard condition, before rclpy's context goes
         if self.trace is not None:
             self.trace.write(self.trace_out)
 

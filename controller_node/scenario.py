@@ -49,8 +49,7 @@ class ControllerScenario:
         st, i = self._ref_stamps, self._ref_i
         while i < len(st) and st[i][0] <= sns:
             self.reference_m = st[i][1]
-            self.outbox.post("info", f"scenario: reference_m := {st[i][1]!r} at the measurement stamped {sns}",
-                             {"kind": "reference", "value": st[i][1]})
+            self._post_reference(st[i][1], sns)
             i += 1
         if self._ref_stamps is st:  # not rescheduled meanwhile by a new start event
             self._ref_i = i

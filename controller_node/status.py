@@ -12,6 +12,8 @@ class ControllerStatus:
 
     def stats(self) -> dict:
         """Snapshot for /diagnostics (executor thread; copies, never blocks the loop)."""
+        if self.native is not None:
+            self._pull_native()
         now, n = time.monotonic_ns(), self.received
         t_prev, n_prev = self._last_diag
         self._last_diag = (now, n)
@@ -44,6 +46,8 @@ class ControllerStatus:
 
     def probes(self) -> dict:
         """The whole run's probes, for ``--stats-out`` (gimc bench)."""
+        if self.native is not None:
+            self._pull_native()
         out = {"answered": self.received, "missed_samples": self.missed, "published": self.received,
                "safe_commands": self.lost_events, "bad_measurements": self.stepper.bad_measurements if self.stepper else 0,
                "stamp_base_ns": self._stamp_base}

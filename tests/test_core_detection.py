@@ -216,11 +216,11 @@ def test_late_notices_model_the_plants_late_command_events():
 def test_the_late_command_hold_removes_the_jitter_false_alarm_offline(design):
     """Seed 20 of LIVE_JITTER at rest for 30 s is the one of 16 such runs whose late commands lift
     e to 5.3 E_th (a switch on the nominal plant); with the plant's late-command notices held
-    (hold_on_late, as the live nodes do) it stays on K0. Fails without the hold's model."""
+    (late_command_s, as the live nodes do) it stays on K0. Fails without the hold's model."""
     sc = Scenario("rest", "", 30.0, None, [], 0.0)
     kw = dict(seed=20, jitter=LIVE_JITTER)
     assert simulate(design, "GIMC_detector", sc, load_threshold(), **kw).switch.any()
-    assert not simulate(design, "GIMC_detector", sc, load_threshold(), hold_on_late=True, **kw).switch.any()
+    assert not simulate(design, "GIMC_detector", sc, load_threshold(), late_command_s=LATE_COMMAND_S, **kw).switch.any()
 
 
 @pytest.mark.parametrize("mass", [0.4, 0.375])

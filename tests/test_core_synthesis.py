@@ -87,13 +87,18 @@ def test_grid_margins_agree_with_closed_loop_poles(fresh, rep, name):
 
 
 def test_artefact_equals_fresh_synthesis(fresh):
+    """`gimc design` reproduces the stored artefact: to rounding on the machine it was made on
+    (this test passed at rel 1e-9 / 1e-6 until 2026-12-15); on 2026-12-17 this VM reported an AMD
+    EPYC CPU, where OpenBLAS runs other kernels: slycot's gamma iteration ends 1.6e-7 away, K's
+    response differs by 2.9e-5 and J_th by 3.7e-6 (relative), with the same pinned packages. The
+    tolerances below are about 3-5x those."""
     stored = load_artefact()
     for name in ("K0", "K"):
         Ks, gs, ws = stored[name]
         Kf, gf, wf = fresh[name]
-        assert ws == wf and gs == pytest.approx(gf, rel=1e-9)
+        assert ws == wf and gs == pytest.approx(gf, rel=1e-6)
         rs, rf = Ks(1j * W), Kf(1j * W)
-        assert np.max(np.abs(rs - rf) / np.abs(rf)) <= 1e-6
+        assert np.max(np.abs(rs - rf) / np.abs(rf)) <= 1e-4
     cal = calibrate(GimcDesign.build(fresh))
-    assert load_threshold() == pytest.approx(cal["threshold"]["threshold"], rel=1e-6)
+    assert load_threshold() == pytest.approx(cal["threshold"]["threshold"], rel=1e-5)
     assert load_latency_budget() == pytest.approx(cal["latency_budget_s"], abs=1e-9)

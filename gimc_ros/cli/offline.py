@@ -233,7 +233,7 @@ def add_subcommands(sub) -> None:
     p.set_defaults(func=cmd_bench_step)
     p = sub.add_parser("study", help="studies beyond the paper: tables and plots")
     p.add_argument("name", help="scenarios | switching | calibration | faults | sweep | sweep_fine | detection | "
-                                "stall | bode | all")
+                                "stall | late | bode | all")
     p.add_argument("--out", default="out/study")
     p.add_argument("--recording", default=None, help="CSV trace of the live service for the calibration study")
     add_study_backend_options(p)

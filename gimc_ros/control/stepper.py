@@ -269,6 +269,27 @@ class GimcStepper:
             raise ValueError(f"mode {mode!r} is not one of {MODES}")
         self.mode = mode
 
+    def export(self) -> dict:
+        """Once (a native hot path's set-up): what :meth:`step` uses ('Cout', 'Phi', 'xo_seed', 'ints',
+        'doubles': gimc_ros/ros/hotloop.c, ``gh_load``) and the configuration ('config')."""
+        so, sq, skoq = self._so, self._sq, self._skoq
+        sw = self.switch
+        return {
+            "n": self.n, "Cout": np.ascontiguousarray(self._Cout), "Phi": np.ascontiguousarray(self._Phi),
+            "xo_seed": np.ascontiguousarray(self._xo_seed, dtype=float),
+            "ints": [self._iy, self._ir, self._iu, so.start, so.stop, sq.start, sq.stop, skoq.stop, self._gate_n,
+                     self._hold_n, self._hold_max_n, self._open_n, self._arm_k],
+            "doubles": [self.dt, self.gap_lo_m, self.gap_hi_m, self.gap_op_m, self.current_op_A, self.u_lo, self.u_hi,
+                        self._a_e, self._a_s, self._clip_s, self.gate_step_m, self._qd],
+            "config": {"threshold": sw.threshold, "energy_threshold": sw.energy_threshold,
+                       "persistent_threshold": sw.persistent_threshold,
+                       "step_threshold": math.nan if sw._step_threshold is None else float(sw._step_threshold),
+                       "rule": sw.rule, "off_ratio": sw.off_ratio, "dwell_s": sw.dwell_s, "probe_s": sw.probe_s,
+                       "max_dwell_s": sw.max_dwell_s, "hold_s": sw.hold_s, "quiet_s": sw.quiet_s,
+                       "settle_s": sw.settle_s, "mode": self.mode, "switch_init": self._init,
+                       "ramp_rate": self._ramp_rate},
+        }
+
     @property
     def state(self) -> np.ndarray:
         """Copy of the state vector [x_k, x_o, x_q, x_h]."""
@@ -376,53 +397,4 @@ class GimcStepper:
         res.gated = gated
         res.held = held
         res.switch_on = on
-        return res
-
-
-class LtiStepper:
-    """A plain discrete controller u = K e (for the K0-only and K-only comparisons), with the same
-    ``step`` interface, output limits and bad-measurement handling as :class:`GimcStepper`."""
-
-    def __init__(self, design: GimcDesign, which: str = "k"):
-        ctl = {"k": design.k, "k0": design.k0}[which]
-        p = design.params
-        self.dt = design.dt
-        self.gap_op_m = p.gap_op_m
-        self.current_op_A = p.current_op_A
-        self.gap_lo_m, self.gap_hi_m = p.gap_min_m, p.gap_max_m
-        self.u_lo = p.current_min_A - self.current_op_A
-        self.u_hi = p.current_max_A - self.current_op_A
-        n = ctl.order
-        self._M = np.zeros((n + 1, n + 1))  # [x+; u] = M [x; e]
-        self._M[:n, :n] = ctl.A
-        self._M[:n, n] = ctl.B[:, 0]
-        self._M[n, :n] = ctl.C[0]
-        self._M[n, n] = ctl.D[0, 0]
-        self.n = n
-        self._v = np.zeros(n + 1)
-        self._o = np.zeros(n + 1)
-        self.result = StepResult()
-        self.result.current_A = self.current_op_A
-        self.bad_measurements = 0
-        self.saturated = 0
-
-    def step(self, gap_m: float, reference_m: float = 0.0) -> StepResult:
-        """Once per sample: u = K e; allocates nothing."""
-        res = self.result
-        if not (self.gap_lo_m <= gap_m <= self.gap_hi_m):
-            self.bad_measurements += 1
-            res.valid = False
-            return res
-        res.valid = True
-        self._v[self.n] = reference_m - (gap_m - self.gap_op_m)
-        np.dot(self._M, self._v, out=self._o)
-        u = float(self._o[self.n])
-        if u < self.u_lo:
-            u = self.u_lo
-            self.saturated += 1
-        elif u > self.u_hi:
-            u = self.u_hi
-            self.saturated += 1
-        self._v[: self.n] = self._o[: self.n]
-        res.current_A = self.current_op_A + u
         return res

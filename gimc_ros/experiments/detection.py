@@ -1,8 +1,9 @@
 """Studies of the detector (issue 12, docs/detection.md): the calibration of both statistics
-(false alarms against detection delay) and host stalls (the
-evidence-hold window of :meth:`gimc_ros.control.stepper.GimcStepper.hold_evidence`).
+(false alarms against detection delay), host stalls (the
+evidence-hold window of :meth:`gimc_ros.control.stepper.GimcStepper.hold_evidence`) and late
+commands (the limit of the plant's late_command notices).
 
-``gimc study detection --out DIR`` and ``gimc study stall --out DIR`` (the fine sweep,
+``gimc study detection``, ``gimc study stall`` and ``gimc study late`` (``--out DIR``) (the fine sweep,
 ``gimc study sweep_fine``, is in :mod:`.sweep`). Seeded and reproducible; the runs are spread over the
 workers of a :class:`~.parallel.Backend` (all local cores by default) with the same results on any of them.
 """
@@ -14,8 +15,9 @@ import numpy as np
 
 from ..control.design import GimcDesign
 from ..control.plant import PERTURBED_DELAY_S, PERTURBED_MASS_KG, STABILITY_DELAY_S, TS_S
-from ..sim.closedloop import LEGACY, Scenario, metrics, simulate
-from .calibration import DETECTOR_PROFILES, nominal_detector_run
+from ..control.stepper import LATE_COMMAND_S
+from ..sim.closedloop import LEGACY, LIVE_JITTER, Scenario, metrics, simulate
+from .calibration import DETECTOR_PROFILES, nominal_detector_run, persistent_statistic
 from .parallel import Backend, map_cells
 from .tables import fmt
 from .tables import write_study as _write
@@ -174,4 +176,71 @@ def stall_study(design: GimcDesign, threshold: float, out: Path | None = None,
             lines.append(f"| {lab} | {res['false_alarms'][lab]} / {len(nominal)} | "
                          f"{res['fault_missed'].get(lab, '-')} | {fmt(res['fault_delay_max_s'].get(lab), '.3f')} |")
         _write(out, "stall", res, lines)
+    return res
+
+
+# -- late commands: the plant's late_command notices (docs/detection.md, "Late commands") ----------
+#: notice limits studied (s); None: no late-command hold
+LATE_LIMITS_S = (None, 2e-3, LATE_COMMAND_S, 5e-3)
+LATE_REST_SEEDS = tuple(range(11, 27))  #: jittered at-rest runs of LATE_REST_S
+LATE_REST_S = 30.0
+LATE_FAULT_ONSETS_S = (0.8, 1.1, 1.4, 1.7, 2.0)
+LATE_FAULT_SEEDS = tuple(range(1, 9))
+
+
+def _late_rest_run(args) -> dict:
+    """Peaks (x their thresholds) of a jittered nominal run at rest, outside gates and holds."""
+    design, threshold, seed, limit = args
+    tr = nominal_detector_run(design, DETECTOR_PROFILES[0], seed, 0.0, jitter=LIVE_JITTER,
+                              duration_s=LATE_REST_S, late_command_s=limit)
+    w = (tr.t_s >= 0.5 - 1e-12) & ~tr.gated & ~tr.held
+    return {"e": float(tr.energy[w].max() / design.energy_threshold), "r": float(np.abs(tr.r)[w].max() / threshold),
+            "s": float(persistent_statistic(tr, 0.5)[w].max() / design.persistent_threshold), "held": float(tr.held.mean())}
+
+
+def _late_fault_run(args) -> float | None:
+    """Switch-on delay (s) of a fault at ``onset`` under the live jitter; None if none (or one before it)."""
+    design, threshold, fault, onset, seed, limit = args
+    sc = Scenario("late", "", onset + 1.5, None, [(onset, a, v) for a, v in STALL_FAULTS[fault]], 0.0)
+    tr = simulate(design, "GIMC_detector", sc, threshold, seed=seed, jitter=LIVE_JITTER, late_command_s=limit)
+    if tr.switch[tr.t_s < onset - 1e-12].any():
+        return None
+    i = np.flatnonzero(tr.switch)
+    return float(tr.t_s[i[0]] - onset) if len(i) else None
+
+
+def late_study(design: GimcDesign, threshold: float, out: Path | None = None, backend: Backend | None = None) -> dict:
+    """Per late-command notice limit (:data:`LATE_LIMITS_S`): peaks of the jittered 30-s rests and
+    their held share; for none and LATE_COMMAND_S, the detection delays of the 1.5 ms delay and
+    Table II under the same jitter."""
+    rest = [(design, threshold, s, lim) for lim in LATE_LIMITS_S for s in LATE_REST_SEEDS]
+    limits = (None, LATE_COMMAND_S)
+    faults = [(design, threshold, f, o, s, lim) for lim in limits for f in STALL_FAULTS
+              for o in LATE_FAULT_ONSETS_S for s in LATE_FAULT_SEEDS]
+    rr = map_cells(_late_rest_run, rest, backend, label="late: rests")
+    fr = map_cells(_late_fault_run, faults, backend, label="late: faults")
+    res = {"rest": {}, "faults": {}}
+    n = len(LATE_REST_SEEDS)
+    for i, lim in enumerate(LATE_LIMITS_S):
+        part = rr[i * n:(i + 1) * n]
+        res["rest"][str(lim)] = {"over": sum(max(x["e"], x["r"], x["s"]) > 1.0 for x in part), "runs": n,
+                                 **{k: max(x[k] for x in part) for k in ("e", "r", "s")},
+                                 "held": float(np.mean([x["held"] for x in part]))}
+    m = len(faults) // len(limits) // len(STALL_FAULTS)
+    for i, (lim, f) in enumerate((lim, f) for lim in limits for f in STALL_FAULTS):
+        d = fr[i * m:(i + 1) * m]
+        ok = [x for x in d if x is not None]
+        res["faults"][f"{f}, {lim}"] = {"switched": len(ok), "runs": m, "median_s": float(np.median(ok)) if ok else None,
+                                       "max_s": max(ok, default=None)}
+    if out is not None:
+        lines = [f"Jittered at-rest runs of {LATE_REST_S:g} s (LIVE_JITTER, seeds {LATE_REST_SEEDS[0]}-{LATE_REST_SEEDS[-1]}):", "",
+                 "| late_command above | runs over a threshold | peaks e / abs(r) / s (x threshold) | samples held |",
+                 "|---|---|---|---|"]
+        for lim, v in zip(LATE_LIMITS_S, res["rest"].values()):
+            lab = "(no hold)" if lim is None else f"{lim * 1e3:g} ms"
+            lines.append(f"| {lab} | {v['over']} / {v['runs']} | {v['e']:.2f} / {v['r']:.2f} / {v['s']:.2f} | {v['held'] * 100:.1f} % |")
+        lines += ["", "| fault, notice limit | switched | median delay (s) | slowest (s) |", "|---|---|---|---|"]
+        for k, v in res["faults"].items():
+            lines.append(f"| {k} | {v['switched']} / {v['runs']} | {fmt(v['median_s'], '.3f')} | {fmt(v['max_s'], '.3f')} |")
+        _write(out, "late", res, lines)
     return res

@@ -17,7 +17,7 @@ from ..control.design import GimcDesign, load_artefact, load_threshold
 from ..control.plant import PERTURBED_DELAY_S, PERTURBED_MASS_KG, STABILITY_DELAY_S, TS_S
 from ..sim.closedloop import Scenario, metrics, simulate
 from .calibration import MARGIN
-from .detection import detection_study, stall_study
+from .detection import detection_study, late_study, stall_study
 from .parallel import Backend, map_cells, session
 from .scenarios import SCENARIOS, run_scenarios
 from .sweep import SWEEP_DELAYS_S, SWEEP_MASSES_KG, fine_sweep_study, sweep_study  # noqa: F401 (API)
@@ -319,7 +319,7 @@ def scenario_study(design: GimcDesign, threshold: float, out: Path | None = None
 
 STUDIES = {"scenarios": scenario_study, "switching": switching_study, "calibration": calibration_study, "faults": fault_study,
            "sweep": sweep_study, "bode": bode_study, "detection": detection_study, "sweep_fine": fine_sweep_study,
-           "stall": stall_study}
+           "stall": stall_study, "late": late_study}
 
 
 _write = write_study
@@ -327,7 +327,7 @@ _write = write_study
 
 #: the studies whose runs are spread over a :class:`~.parallel.Backend` (the others run a few
 #: simulations in process)
-PARALLEL_STUDIES = ("calibration", "faults", "sweep", "sweep_fine", "detection", "stall")
+PARALLEL_STUDIES = ("calibration", "faults", "sweep", "sweep_fine", "detection", "stall", "late")
 
 
 def run(names, out: Path, recording: Path | None = None, backend: Backend | None = None) -> dict:

@@ -43,6 +43,11 @@ class HotReader:
         m = self._take(self._type, True)
         return None if m is None else m[0]
 
+    @property
+    def handle(self):
+        """The pybind subscription (its ``pointer``: the rcl_subscription_t, for a native loop)."""
+        return self._sub
+
     def get_publisher_count(self) -> int:
         return self._sub.get_publisher_count()
 

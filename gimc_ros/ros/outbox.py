@@ -2,8 +2,9 @@
 
 The hot side only appends to a deque (atomic, never blocks, no I/O) and triggers a guard condition
 (:meth:`Outbox.attach_to`); the executor wakes on it, drains the deque, logs the lines and publishes
-the events. Nothing polls: between transitions the executor sleeps and the hot path has the GIL. Used for rare transitions (a switch, a stale gap, a
-parameter applied at a sample boundary, a contact event), so the 1 kHz path logs nothing.
+the events. Nothing polls: between transitions the executor sleeps and the hot path has the GIL.
+Used for rare transitions (a switch, a stale gap, a parameter applied at a sample boundary, a
+contact event), so the 1 kHz path logs nothing.
 """
 from __future__ import annotations
 

@@ -95,6 +95,10 @@ def controller_specs(threshold: float) -> list[ParamSpec]:
                   "start event); '' = none", "str", read_only=True),
         ParamSpec("rt_priority", 50, "SCHED_FIFO priority of the measurement -> command thread (0: normal; "
                   "refused without CAP_SYS_NICE / an rtprio limit: then a WARN and normal scheduling)", "int", lo=0, hi=99, read_only=True),
+        ParamSpec("hot_path", "native", "the measurement -> command path: 'native' (C without the GIL, "
+                  "gimc_ros/ros/hotloop.c, built with gcc on first use and checked against the Python "
+                  "step; if it cannot be, a WARN and 'python') or 'python'", "str", choices=("native", "python"),
+                  read_only=True),
         ParamSpec("stale_after_s", 0.01, "no measurement for this long = measurements stale: "
                   "noticed (counted, logged, ERROR on /diagnostics at once); the plant keeps the last "
                   "command; must be below lost_peer_timeout_s", lo=0.002, hi=0.5, unit="s",

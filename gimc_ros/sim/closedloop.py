@@ -16,8 +16,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..control.design import GimcDesign
+from ..control.lti import LtiStepper
 from ..control.plant import TS_S
-from ..control.stepper import LATE_COMMAND_S, GimcStepper, LtiStepper
+from ..control.stepper import LATE_COMMAND_S, GimcStepper
 from .simulator import MaglevSimulator, SimConfig
 
 CONTROLLERS = ("K0", "K", "GIMC", "GIMC_detector")
@@ -162,12 +163,12 @@ def _stall_samples(stalls, n: int) -> np.ndarray:
 LATE_NOTICE_S = 2e-3
 
 
-def late_notices(transport_s: np.ndarray, n: int) -> dict:
-    """{controller sample: samples late} for the commands whose transport exceeds LATE_COMMAND_S:
+def late_notices(transport_s: np.ndarray, n: int, limit_s: float = LATE_COMMAND_S) -> dict:
+    """{controller sample: samples late} for the commands whose transport exceeds ``limit_s``:
     the plant node's ``late_command`` events as the controller receives them (the largest, where
     several land on one sample)."""
     out: dict = {}
-    for k in np.flatnonzero(transport_s > LATE_COMMAND_S).tolist():
+    for k in np.flatnonzero(transport_s > limit_s).tolist():
         at = int(np.ceil((k * TS_S + transport_s[k] + LATE_NOTICE_S) / TS_S - 1e-9))
         if at < n:
             out[at] = max(out.get(at, 0), int(transport_s[k] / TS_S))
@@ -179,16 +180,17 @@ def simulate(design: GimcDesign, controller: str, scenario: Scenario, threshold:
              latency_s: float = 0.0, noise_std_m: float = 2e-6, seed: int = 1,
              step_m: float = STEP_M, step_back_s: float | None = None, stalls=(),
              stall_mode: str = "skip", hold_on_stall: bool = False, jitter: Jitter | None = None,
-             wire_float32: bool = False, hold_on_late: bool = False, **switch_kw) -> Trace:
+             wire_float32: bool = False, late_command_s: float | None = None, **switch_kw) -> Trace:
     """Closed loop: sample, step the controller, queue the command ``latency_s`` later (the
     timing model of the ROS service), integrate one sample. ``switch_kw`` go to
     :class:`GimcStepper` (detector, rule, ramp_s, switch_init, ...). ``stalls``: (t_s,
     duration_s) in which the controller does not run (:data:`STALL_MODES`); ``hold_on_stall``:
     it calls ``hold_evidence(missed samples)`` when it resumes, as the controller node does.
     ``jitter``: per-sample latency (:class:`Jitter`, seeded by ``seed``) added to ``latency_s``;
-    ``hold_on_late``: a command whose jitter exceeds ``LATE_COMMAND_S`` is announced as the plant
-    node does, and the controller calls ``hold_evidence(samples late)`` at its first step at
-    least ``LATE_NOTICE_S`` after the command arrived (:func:`late_notices`). ``wire_float32``: the controller gets the measurement as the ``gap`` topic carries it
+    ``late_command_s`` (the nodes use ``LATE_COMMAND_S``; None: off): a command whose jitter exceeds it
+    is announced as the plant node does, and the controller calls ``hold_evidence(samples late)``
+    at its first step at least ``LATE_NOTICE_S`` after the command arrived (:func:`late_notices`).
+    ``wire_float32``: the controller gets the measurement as the ``gap`` topic carries it
     (``sensor_msgs/Range.range`` is a float32: ~0.5 nm at 5 mm), for sample-exact live twins.
     Faults (plant parameters) apply at the first sample with ``k Ts >= t_s``, equal times in the
     given order, before that sample's measurement (as plant_sim_node); ``scenario.plant`` sets
@@ -208,7 +210,7 @@ def simulate(design: GimcDesign, controller: str, scenario: Scenario, threshold:
     flags = {k: np.zeros(n, dtype=bool) for k in ("sw", "gated", "held")}
     stalled = _stall_samples(stalls, n)
     lat = np.full(n, latency_s) if jitter is None else latency_s + jitter.latencies(n, seed)
-    notices = late_notices(lat - latency_s, n) if hold_on_late and jitter is not None else {}
+    notices = late_notices(lat - latency_s, n, late_command_s) if late_command_s and jitter is not None else {}
     queue, missed = [], 0
     faults = sorted(scenario.faults, key=lambda f: f[0])
     refs = _reference_profile(scenario, n, step_m, step_back_s)
