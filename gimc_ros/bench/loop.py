@@ -44,7 +44,7 @@ DEFAULT_FLOOR = Path(__file__).resolve().parents[3] / "shared" / "floor" / "run.
 RT_PRIORITY = int(os.environ.get("GIMC_BENCH_RT_PRIORITY", "50"))
 
 
-def _commands(kind: str, duration: float, rate: float, tmp: Path) -> tuple[list, list]:
+def _commands(kind: str, duration: float, rate: float, tmp: Path, hot_path: str = "native") -> tuple[list, list]:
     py = sys.executable
     if kind == "baseline":
         ctl = [py, "-m", "gimc_ros.bench.baseline", "controller", "--out", str(tmp / "ctl.json")]
@@ -53,7 +53,7 @@ def _commands(kind: str, duration: float, rate: float, tmp: Path) -> tuple[list,
     else:
         rt = f"rt_priority:={RT_PRIORITY}"
         ctl = [py, "-m", "controller_node", "--stats-out", str(tmp / "ctl.json"),
-               "--ros-args", "-p", rt]
+               "--ros-args", "-p", rt, "-p", f"hot_path:={hot_path}"]
         plant = [py, "-m", "plant_sim_node", "--stats-out", str(tmp / "plant.json"),
                  "--duration", str(duration), "--ros-args", "-p", f"rate_hz:={rate}", "-p", rt]
     return ctl, plant
@@ -82,14 +82,44 @@ class _Proc:
         self.rusage, self.wall = ru, time.monotonic() - self.t0
         raise TimeoutError(f"{self.p.args[:4]} did not finish in {timeout} s")
 
+    def cpu_s(self) -> float | None:
+        """CPU time (s) used so far, all threads (/proc; None once it has ended)."""
+        try:
+            with open(f"/proc/{self.p.pid}/stat") as fh:
+                f = fh.read().rsplit(")", 1)[1].split()
+            return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+        except (OSError, IndexError, ValueError):
+            return None
+
     def interrupt(self):
         if self.p.returncode is None:
             os.killpg(self.p.pid, signal.SIGINT)
 
-    def resources(self) -> dict:
+    def resources(self, steady=None) -> dict:
+        """Whole-run CPU (start-up included: imports, the design) and peak RSS; ``steady``:
+        (cpu_s, wall_s) over the running loop only, as ``steady_cpu_pct``."""
         ru = self.rusage
         cpu = ru.ru_utime + ru.ru_stime
-        return {"cpu_s": cpu, "cpu_pct": 100.0 * cpu / self.wall, "peak_rss_mb": ru.ru_maxrss / 1024.0}
+        out = {"cpu_s": cpu, "cpu_pct": 100.0 * cpu / self.wall, "peak_rss_mb": ru.ru_maxrss / 1024.0}
+        if steady is not None:
+            out["steady_cpu_pct"] = 100.0 * steady[0] / steady[1]
+        return out
+
+
+#: steady-state CPU window: from this long after the plant starts to STEADY_TAIL_S before its end
+STEADY_START_S, STEADY_TAIL_S = 5.0, 1.0
+
+
+def _steady_cpu(procs, duration: float) -> list:
+    """(cpu_s, wall_s) of each process over the steady window, or Nones (a short run, or one ended)."""
+    span = duration - STEADY_START_S - STEADY_TAIL_S
+    if span < 2.0:
+        return [None] * len(procs)
+    time.sleep(STEADY_START_S)
+    t0, c0 = time.monotonic(), [p.cpu_s() for p in procs]
+    time.sleep(span)
+    t1, c1 = time.monotonic(), [p.cpu_s() for p in procs]
+    return [None if a is None or b is None else (b - a, t1 - t0) for a, b in zip(c0, c1)]
 
 
 def _pct(a_us, qs=(50, 99, 99.9)) -> dict:
@@ -98,16 +128,17 @@ def _pct(a_us, qs=(50, 99, 99.9)) -> dict:
     return {k: (None if v != v else v) for k, v in d.items()}
 
 
-def run_one(kind: str, duration: float, rate: float, domain: int, hog: bool = False) -> dict:
+def run_one(kind: str, duration: float, rate: float, domain: int, hog: bool = False, hot_path: str = "native") -> dict:
     with tempfile.TemporaryDirectory(prefix=f"gimc-bench-{kind}-") as d:
         tmp = Path(d)
         log = open(tmp / "log.txt", "w")
-        ctl_cmd, plant_cmd = _commands(kind, duration, rate, tmp)
+        ctl_cmd, plant_cmd = _commands(kind, duration, rate, tmp, hot_path)
         env = ros_env(domain)
         ctl = _Proc(ctl_cmd, env, log)
         time.sleep(1.0)
         plant = _Proc(plant_cmd, env, log)
         try:
+            steady_ctl, steady_plant = _steady_cpu((ctl, plant), duration)
             plant.wait(duration * 3 + 60)
         finally:
             ctl.interrupt()
@@ -138,8 +169,8 @@ def run_one(kind: str, duration: float, rate: float, domain: int, hog: bool = Fa
         "step_us": _pct(np.asarray(c["step_ns"], dtype=float) / 1e3, (50, 99)),
         # ours only: stamp -> the controller's receive (the forward half of the latency)
         "forward_latency_us": _pct(np.asarray(c.get("rx_latency_ns", []), dtype=float) / 1e3),
-        "plant": plant.resources(),
-        "controller": ctl.resources(),
+        "plant": plant.resources(steady_plant),
+        "controller": ctl.resources(steady_ctl),
         "ball": {"gap_m": p.get("gap_m"), "contact": p.get("contact")},
     }
     if kind == "ours":
@@ -207,16 +238,16 @@ class Hog:
 
 
 def bench(duration: float, rate: float, hog: bool, domain: int, out: Path | None,
-          floor: Path = DEFAULT_FLOOR, baseline: bool = True) -> dict:
+          floor: Path = DEFAULT_FLOOR, baseline: bool = True, hot_path: str = "native") -> dict:
     h = Hog() if hog else None
     try:
-        ours = run_one("ours", duration, rate, domain)
+        ours = run_one("ours", duration, rate, domain, hot_path=hot_path)
         fl = run_floor(floor, duration, rate, domain + 2)
         base = run_one("baseline", duration, rate, domain + 1) if baseline else None
     finally:
         if h:
             h.stop()
-    res = {"rate_hz": rate, "duration_s": duration, "hog": hog, "machine": machine(),
+    res = {"rate_hz": rate, "duration_s": duration, "hog": hog, "hot_path": hot_path, "machine": machine(),
            "ours": ours, "floor": fl, "baseline": base}
     if fl is not None:
         res["ratio_ours_over_floor"] = {q: ours["latency_us"][q] / fl["rtt_us"][q] for q in ("p50", "p99", "p999")

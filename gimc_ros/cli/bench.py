@@ -28,7 +28,8 @@ def cmd_bench(args) -> int:
             held = [r["rate_hz"] for r in rows if r["holds"]]
             print(f"highest rate that holds (< 0.1 % missed): {max(held) if held else None} Hz")
         return 0
-    res = bench(args.duration, args.rate, args.hog, args.domain, out, Path(args.floor), not args.no_baseline)
+    res = bench(args.duration, args.rate, args.hog, args.domain, out, Path(args.floor), not args.no_baseline,
+                hot_path=args.hot_path)
     if args.json:
         print(json.dumps(res, indent=2))
         return 0
@@ -37,10 +38,16 @@ def cmd_bench(args) -> int:
     return 0
 
 
+def _cpu(r: dict) -> str:
+    steady = r.get("steady_cpu_pct")
+    return f"{r['cpu_pct']:.0f} ({'-' if steady is None else f'{steady:.0f}'}) / {r['peak_rss_mb']:.0f}"
+
+
 def print_report(res: dict) -> None:
     """The bench's tables: the stage breakdown, then ours against the floor and the baseline."""
     m, o = res["machine"], res["ours"]
-    print(f"{res['rate_hz']:.0f} Hz for {res['duration_s']:.0f} s{' with a CPU hog' if res['hog'] else ''}; "
+    hog = " with a CPU hog" if res["hog"] else ""
+    print(f"{res['rate_hz']:.0f} Hz for {res['duration_s']:.0f} s{hog}, hot path {res.get('hot_path')}; "
           f"{m['cores']} cores, Linux {m['kernel']}, Python {m['python']}, rclpy {m['rclpy']}, {m['rmw']}")
     print(f"{'stage (us)':26s} {'p50':>8s} {'p99':>8s} {'p99.9':>8s} {'max':>9s}")
     for k, v in o["stages_us"].items():
@@ -56,8 +63,8 @@ def print_report(res: dict) -> None:
             ("missed deadlines (> Ts/2 late)", lambda r: str(r["missed_deadlines"])),
             ("latency p50/p99/p99.9 us", lambda r: "/".join(fmt(r["latency_us"][k], ".0f") for k in ("p50", "p99", "p999"))),
             ("command within its sample", lambda r: f"{100 * r['same_sample_share']:.2f} %"),
-            ("plant CPU % / peak RSS MB", lambda r: f"{r['plant']['cpu_pct']:.0f} / {r['plant']['peak_rss_mb']:.0f}"),
-            ("controller CPU % / RSS MB", lambda r: f"{r['controller']['cpu_pct']:.0f} / {r['controller']['peak_rss_mb']:.0f}")]
+            ("plant CPU % (steady) / peak RSS MB", lambda r: _cpu(r["plant"])),
+            ("controller CPU % (steady) / RSS MB", lambda r: _cpu(r["controller"]))]
     base = res.get("baseline")
     print(f"{'':32s} {'ours':>22s} {'baseline' if base else '':>22s}")
     for lab, f in rows:
@@ -97,5 +104,7 @@ def add_subcommands(sub) -> None:
     p.add_argument("--out", default="out/bench")
     p.add_argument("--floor", default=str(DEFAULT_FLOOR), help="the C floor's run.sh (skipped if missing)")
     p.add_argument("--no-baseline", action="store_true", help="skip the plain-rclpy baseline")
+    p.add_argument("--hot-path", choices=("native", "python"), default="native",
+                   help="the controller's measurement -> command path (its hot_path parameter)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)
