@@ -30,7 +30,7 @@
     scenario_file: ''
     # an int in [0, 99]: SCHED_FIFO priority of the measurement -> command thread (0: normal; refused without CAP_SYS_NICE / an rtprio limit: then a WARN and normal scheduling)
     rt_priority: 50
-    # one of 'native', 'python': the measurement -> command path: 'native' (C without the GIL, gimc_ros/ros/native/hotloop.c, built with gcc on first use and checked against the Python step; if it cannot be, a WARN and 'python') or 'python'
+    # one of 'native', 'python': the measurement -> command path: 'native' (C without the GIL, gimc_ros/ros/hotloop.c, built with gcc on first use and checked against the Python step; if it cannot be, a WARN and 'python') or 'python'
     hot_path: native
     # a finite float in [0.002, 0.5] s: no measurement for this long = measurements stale: noticed (counted, logged, ERROR on /diagnostics at once); the plant keeps the last command; must be below lost_peer_timeout_s
     stale_after_s: 0.01

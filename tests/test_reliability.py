@@ -152,12 +152,28 @@ def test_host_freeze_of_both_nodes_is_not_a_lost_peer(nodes, probe):
     probe.wait_sim(1.5, timeout=60, procs=nodes)
     _wait_levitated(probe, nodes)
     n_active = len(_active_names(probe))
-    os.killpg(plant.pid, signal.SIGSTOP)
-    os.killpg(ctl.pid, signal.SIGSTOP)
-    time.sleep(0.4)
-    os.killpg(ctl.pid, signal.SIGCONT)
-    time.sleep(0.02)
-    os.killpg(plant.pid, signal.SIGCONT)
+    # the freeze itself at a priority above the nodes' loops (SCHED_FIFO 50): on a loaded machine a
+    # test process preempted between the signals would make the plant really silent for > 250 ms
+    try:
+        old = os.sched_getscheduler(0), os.sched_getparam(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(60))
+    except OSError:
+        old = None
+    try:
+        t0 = time.monotonic()
+        os.killpg(plant.pid, signal.SIGSTOP)
+        os.killpg(ctl.pid, signal.SIGSTOP)
+        t1 = time.monotonic()
+        time.sleep(0.4)
+        t2 = time.monotonic()
+        os.killpg(ctl.pid, signal.SIGCONT)
+        time.sleep(0.02)
+        os.killpg(plant.pid, signal.SIGCONT)
+        t3 = time.monotonic()
+    finally:
+        if old is not None:
+            os.sched_setscheduler(0, old[0], old[1])
+    assert t1 - t0 < 0.1 and t3 - t2 < 0.15, (t1 - t0, t3 - t2)  # the freeze was what it says
     t_back = probe.t_sim
     _wait(lambda: probe.t_sim > t_back + 1.0, 20.0, "1 s of simulation after the freeze")
     nodes.alive()
