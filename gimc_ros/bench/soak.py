@@ -6,7 +6,8 @@ no extra flags). Every ``step_every_s`` the reference toggles between 0 and +1 m
 ``cli_every_s`` a short-lived rclpy process (``gimc param get``) starts beside them. With
 ``stalls`` N, the controller process is also stopped (SIGSTOP) for 5-20 ms N times at random
 instants (SIGCONT after): a host stall, which must not read as a plant fault. At the end, with
-``fault``, the 1.5 ms delay is injected and the time to the switch measured.
+``fault``, the 1.5 ms delay is injected and the time to the switch measured; then, once the loop is back on K0, the same for Table II
+(the lighter ball and its delay).
 
 Reported: switch edges on the nominal plant (the controller's /diagnostics ``switches``: on and off
 edges), contacts (the ball left its levitation), stale events (no measurement for 10 ms), the
@@ -24,7 +25,7 @@ import sys
 import time
 from pathlib import Path
 
-from ..control.plant import STABILITY_DELAY_S
+from ..control.plant import NOMINAL, PERTURBED_DELAY_S, PERTURBED_MASS_KG, STABILITY_DELAY_S
 from ..ros.session import RosSession, diag_values, ros_env, stop_node
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -64,6 +65,7 @@ def soak(duration_s: float, domain: int, stalls: int = 0, fault: bool = True, st
             res.update(_counts(diag, events))
             if fault:
                 res["fault_switch_s"] = _fault(s, active)
+                res["table2_switch_s"] = _table2(s, active)
     finally:
         res["node_exit_codes"] = [stop_node(p) for p in procs]
     return res
@@ -114,3 +116,22 @@ def _fault(s, active: list) -> float | None:
     t0 = time.monotonic()
     ok = s.wait_for(lambda: any(t > t0 and n != "K0" for t, n in active), 3.0, 0.001)
     return min(t for t, n in active if t > t0 and n != "K0") - t0 if ok else None
+
+
+def _table2(s, active: list, back_s: float = 15.0) -> float | None:
+    """After the delay fault: the delay off, back on K0 (the evidence rule probes it), then Table
+    II's mass and delay at once: wall time to active_controller K (None: not within 3 s, or
+    never back on K0 within ``back_s``)."""
+    s.set_param("/plant_sim", "delay_s", 0.0)
+    t0 = time.monotonic()
+    if not s.wait_for(lambda: any(t > t0 and n == "K0" for t, n in active), back_s, 0.01):
+        return None
+    time.sleep(1.0)
+    s.set_param("/plant_sim", "mass_kg", PERTURBED_MASS_KG)
+    t1 = time.monotonic()
+    s.set_param("/plant_sim", "delay_s", PERTURBED_DELAY_S)
+    ok = s.wait_for(lambda: any(t > t1 and n != "K0" for t, n in active), 3.0, 0.001)
+    s.set_param("/plant_sim", "mass_kg", NOMINAL.mass_kg)
+    s.set_param("/plant_sim", "delay_s", 0.0)
+    return min(t for t, n in active if t > t1 and n != "K0") - t1 if ok else None
+
