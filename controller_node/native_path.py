@@ -54,6 +54,8 @@ class ControllerNativePath:
 
     def _native_events(self) -> None:
         """A thread of its own: the loop's transitions, as the Python loop posts them."""
+        from gimc_ros.ros.native import ACTIVE
+
         nxt = self.native.next_event
         while not self._stop.is_set():
             ev = nxt(200)
@@ -75,8 +77,6 @@ class ControllerNativePath:
                 self._switch_on = bool(code)
                 self._post_switch(bool(code), d[0], CAUSES[int(d[5])], d[1], d[2], d[3], d[4])
             elif kind == "active":
-                from gimc_ros.ros.native import ACTIVE
-
                 self._publish_active(ACTIVE[code])
 
     def _pull_native(self) -> None:

@@ -120,10 +120,15 @@ static void dot(gh_t *h, const double *A, int rows, const double *x, double *y) 
   h->dgemv(101 /* CblasRowMajor */, 111 /* CblasNoTrans */, rows, h->st.m, 1.0, A, h->st.m, x, 1, 0.0, y, 1);
 }
 
+/* Switch.step_threshold: J_step, never below J_th (none given: J_th) */
+static double jstep_of(const stepper_t *s) {
+  return isnan(s->step_given) ? s->threshold : (s->step_given > s->threshold ? s->step_given : s->threshold);
+}
+
 static void switch_reset(stepper_t *s) {
   s->on = 0; s->on_since_s = 0.0; s->off_since_s = -1e9; s->quiet_since_s = 0.0; s->seen = 0; s->sw_switches = 0;
   s->current_dwell_s = s->dwell_s; s->backoff_factor = 1.0;
-  s->jstep = isnan(s->step_given) ? s->threshold : (s->step_given > s->threshold ? s->step_given : s->threshold);
+  s->jstep = jstep_of(s);
   s->last_cause = C_RESET; s->last_t_s = 0.0; s->last_abs_r = 0.0; s->last_energy = 0.0; s->last_slow = 0.0;
 }
 
@@ -312,8 +317,7 @@ static void apply_op(gh_t *h, const op_t *o) {
     case OP_REF_BEGIN: h->ref_n = 0; h->ref_i = 0; h->ref_next = NEVER; h->reference_m = 0.0; h->stamp_shift_ns = 0; break;
     case OP_REF_ADD: if (h->ref_n < MAX_REFS) { h->ref_stamps[h->ref_n] = o->ivalue; h->ref_values[h->ref_n++] = x; } break;
     case OP_REF_END: ref_schedule_next(h); break;
-    case OP_THRESHOLD: s->threshold = x;
-      s->jstep = isnan(s->step_given) ? x : (s->step_given > x ? s->step_given : x); break;
+    case OP_THRESHOLD: s->threshold = x; s->jstep = jstep_of(s); break;
     case OP_ENERGY_TH: s->energy_threshold = x; break;
     case OP_PERSIST_TH: s->persistent_threshold = x; break;
     case OP_STEP_TH: s->step_given = x; break;
