@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 from pathlib import Path
 
@@ -407,6 +408,46 @@ def test_cli_param_get_set_and_refusal_exit_codes(nodes, ros_domain):
     assert r.returncode == 1 and "'turbo'" in r.stderr, r.stdout + r.stderr
     r = _cli(["echo", "gap", "--count", "3", "--timeout", "20"], ros_domain, 60)
     assert r.returncode == 0 and r.stdout.count("range=") == 3, r.stdout + r.stderr
+
+
+def test_cli_up_stops_both_nodes_on_sigterm(ros_domain):
+    """``timeout``/``kill`` of ``gimc up`` stops its nodes, as Ctrl-C does (they run in their own
+    process groups, so nothing else would: before the fix a killed ``up`` left both nodes running)."""
+    import re
+    import signal
+    import subprocess
+    import sys
+
+    from conftest import node_env
+
+    up = subprocess.Popen([sys.executable, "-m", "gimc_ros.cli", "up", "--domain", str(ros_domain)],
+                          env=node_env(ros_domain), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                          start_new_session=True)
+    pids = []
+    try:
+        line = up.stdout.readline()
+        pids = [int(x) for x in re.findall(r"pid (\d+)", line)]
+        assert len(pids) == 2, line
+        time.sleep(3.0)
+        assert all(_alive(p) for p in pids), "a node ended by itself"
+        up.send_signal(signal.SIGTERM)
+        assert up.wait(30) == 0, up.stdout.read()
+        deadline = time.monotonic() + 10
+        while any(_alive(p) for p in pids) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not any(_alive(p) for p in pids), f"nodes {pids} still running after gimc up got SIGTERM"
+    finally:
+        for pid in [up.pid] * (up.poll() is None) + [p for p in pids if _alive(p)]:
+            os.killpg(pid, signal.SIGKILL)
+
+
+def _alive(pid: int) -> bool:
+    """A process that exists and is not a zombie."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
 
 
 def test_controller_lifecycle_through_the_standard_services(nodes, probe):

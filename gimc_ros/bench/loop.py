@@ -69,6 +69,8 @@ class _Proc:
         self.wall = None
 
     def wait(self, timeout: float) -> int:
+        if self.rusage is not None:  # reaped already
+            return self.p.returncode
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             pid, status, ru = os.wait4(self.p.pid, os.WNOHANG)
@@ -134,18 +136,19 @@ def run_one(kind: str, duration: float, rate: float, domain: int, hog: bool = Fa
         log = open(tmp / "log.txt", "w")
         ctl_cmd, plant_cmd = _commands(kind, duration, rate, tmp, hot_path)
         env = ros_env(domain)
-        ctl = _Proc(ctl_cmd, env, log)
-        time.sleep(1.0)
-        plant = _Proc(plant_cmd, env, log)
+        ctl, plant = _Proc(ctl_cmd, env, log), None
         try:
+            time.sleep(1.0)
+            plant = _Proc(plant_cmd, env, log)
             steady_ctl, steady_plant = _steady_cpu((ctl, plant), duration)
             plant.wait(duration * 3 + 60)
         finally:
-            ctl.interrupt()
-            try:
-                ctl.wait(20)
-            except TimeoutError:
-                pass
+            for proc in (x for x in (plant, ctl) if x is not None):  # the plant ended by itself unless interrupted
+                proc.interrupt()
+                try:
+                    proc.wait(20)
+                except TimeoutError:
+                    pass
             log.close()
         logtext = (tmp / "log.txt").read_text()
         try:

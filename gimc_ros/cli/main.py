@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import argparse
+import signal
 
 from . import bench, offline, ros_commands
 
@@ -24,6 +25,15 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
 def main(argv=None) -> int:
+    """SIGTERM and SIGHUP (``timeout``, ``kill``, a closed terminal) stop a command as Ctrl-C
+    does: the nodes that ``up``, ``demo``, ``bench`` and ``soak`` started run in their own
+    process groups, and only the commands' Ctrl-C cleanup stops them."""
     args = build_parser().parse_args(argv)
+    for s in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(s, _interrupt)
     return int(args.func(args) or 0)
