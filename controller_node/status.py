@@ -42,6 +42,7 @@ class ControllerStatus:
             "last_cause": st.last_cause,
             "stale": self.stale, "stale_events": self.stale_events,
             "lost_peer": self.lost, "lost_peer_events": self.lost_events,
+            "hot_path": "native" if self.native is not None else "python",
         }
 
     def probes(self) -> dict:

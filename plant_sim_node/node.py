@@ -2,12 +2,13 @@
 node, in wall-clock real time at 1 kHz (or lockstep). Topics: docs/topics.md; parameters:
 docs/parameters.md (both generated from :mod:`gimc_ros.ros.topics` and :mod:`gimc_ros.ros.specs`).
 
-One thread owns the 1 kHz path (:meth:`PlantSimNode._run`): it sleeps to each absolute deadline
-(:class:`gimc_ros.sim.ticks.TickSchedule`), integrates the sample, publishes the gap as serialised
-CDR on t_k sharp, then waits on the command subscription (a wait set of its own,
-:class:`gimc_ros.ros.hotpath.HotReader`) until the command that echoes t_k arrives and applies it
-with its arrival offset plus the injected ``delay_s`` (the timing model of
-:func:`gimc_ros.sim.closedloop.simulate`). The executor thread serves parameters, ``~/reset`` and
+One thread owns the 1 kHz path (:meth:`PlantSimNode._run`, :mod:`plant_sim_node.hotpath`): it
+sleeps to each absolute deadline (:class:`gimc_ros.sim.ticks.TickSchedule`, adaptive lead),
+publishes the gap as serialised CDR on t_k sharp, waits on the command subscription (a wait set of
+its own) until the command that echoes t_k arrives, applies it with its arrival offset plus the
+injected ``delay_s`` (the timing model of :func:`gimc_ros.sim.closedloop.simulate`), and then
+integrates the next sample. With ``hot_path: native`` the sleep, publish and wait are one C call
+(:mod:`gimc_ros.ros.plant_native`). The executor thread serves parameters, ``~/reset`` and
 /diagnostics and sleeps otherwise: the two threads do not pass the GIL per sample. Parameter
 changes are queued and applied by the loop at a sample boundary.
 
@@ -33,7 +34,7 @@ from std_srvs.srv import Trigger
 
 from gimc_ros.control.plant import NOMINAL, TS_S
 from gimc_ros.control.stepper import LATE_COMMAND_S
-from gimc_ros.ros.cdr import RangePacker, StatePacker, unpack_command
+from gimc_ros.ros.cdr import RangePacker, StatePacker
 from gimc_ros.ros.diagnostics import Ring
 from gimc_ros.ros.hotpath import HotReader, HotWriter
 from gimc_ros.ros.outbox import Outbox
@@ -41,25 +42,24 @@ from gimc_ros.ros.params import ValidatedNode
 from gimc_ros.ros.process import RunProbe, has_guard_conditions, init_rclpy, node_log, parse_node_args, raise_dds_threads, serve
 from gimc_ros.ros.qos import DIAG_QOS, EVENTS_QOS, LOOP_READER_QOS, SENSOR_QOS
 from gimc_ros.ros.specs import plant_specs
-from gimc_ros.sim.realtime import DeadlineSleeper, tune_thread_for_latency
+from gimc_ros.sim.realtime import tune_thread_for_latency
 from gimc_ros.sim.simulator import MaglevSimulator, SimConfig
 from gimc_ros.sim.ticks import TickSchedule
 from gimc_ros.sim.trace import PLANT_COLUMNS, SampleTrace
 
+from .hotpath import LATE_EVERY, RING, PlantHotPath
 from .scenario import PlantScenario
 from .startup import PlantStartup
 from .status import PlantStatus
 
 TS_NS = int(round(TS_S * 1e9))
-RING = 4096  #: samples of history kept for answered flags and latency statistics
 RUNTIME = ("mass_kg", "delay_s", "noise_std_m", "force_disturbance_N", "sensor_gain", "sensor_bias_m",
            "coil_gain")
 NS = 1_000_000_000
 START_LEAD_S = 0.1  #: lockstep: the start event precedes sample 0 by this much
-LATE_EVERY = 10  #: late_command events: at most one per this many samples (the largest since the last)
 
 
-class PlantSimNode(PlantStartup, PlantScenario, PlantStatus, ValidatedNode):
+class PlantSimNode(PlantHotPath, PlantStartup, PlantScenario, PlantStatus, ValidatedNode):
     def __init__(self, duration_s: float | None = None, probe: bool = False, trace_out: str | None = None,
                  executor: str = "single", **kw):
         super().__init__("plant_sim", **kw)
@@ -91,6 +91,7 @@ class PlantSimNode(PlantStartup, PlantScenario, PlantStatus, ValidatedNode):
         self.pub_gap = HotWriter(self, Range, "gap", SENSOR_QOS)
         self.pub_state = HotWriter(self, JointState, "true_state", SENSOR_QOS)
         self.sub_cmd = HotReader(self, JointState, "coil_current", LOOP_READER_QOS)
+        self._init_io()
         self.pub_events = self.create_publisher(String, "events", EVENTS_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", DIAG_QOS)
         self.create_service(Trigger, "~/reset", self._on_reset)
@@ -193,45 +194,31 @@ class PlantSimNode(PlantStartup, PlantScenario, PlantStatus, ValidatedNode):
             time.sleep(START_LEAD_S)
         self.ticks.start(t0)
         self._started = True
-        sleeper = DeadlineSleeper()
-        while not self._stop.is_set():
-            k = self.ticks.k
-            if not self.lockstep:
-                self._wake(k)
-                self._drain_commands()  # late answers of the last sample, before it is integrated
-                # (lockstep ignores an answer after its timeout: it is taken, unmatched, in the wait)
-            gap = self._sample(k)
-            if not self.lockstep:
-                self._record_lateness(k, self.ticks.spin_to_deadline())
-            self._publish(k, gap)
-            if self.lockstep:
-                timeout_ns = int(self.v["lockstep_timeout_s"] * 1e9)
-                self._await_command(k, time.monotonic_ns() + timeout_ns)
-                if k == 0 and self.v["wait_for_controller"]:
-                    self._hold_sample0(timeout_ns)
-                if not self._flags[k % RING] and not self._stop.is_set():
-                    self.timeouts += 1
-                self._publish_state()
-            else:
-                self._await_command(k, self.ticks.deadline_ns(k + 1) - self.ticks.lead_ns)
-                self._publish_state()
-                if self._late_max and k - self._late_post_k >= LATE_EVERY:
-                    self._announce_late(k)
-                sleeper.sleep_until_ns(self.ticks.deadline_ns(k + 1) - self.ticks.lead_ns)
+        one = self._sample_lockstep if self.lockstep else self._sample_native if self.io else self._sample_python
+        k, gap = 0, self._sample(0)
+        while not self._stop.is_set() and one(k, gap):
             self.ticks.advance()
-            if self.n_samples is not None and self.ticks.k >= self.n_samples:
-                self.outbox.post("info", f"{self.ticks.k} samples done (--duration): stopping")
+            k = self.ticks.k
+            if self.n_samples is not None and k >= self.n_samples:
+                self.outbox.post("info", f"{k} samples done (--duration): stopping")
                 self._stop.set()
                 self.request_exit()
+                break
+            gap = self._sample(k)  # integrate [t_{k-1}, t_k] as soon as its command is in
 
-    def _wake(self, k: int) -> None:
-        """Once per sample: sleep to the tick; a stall of this process moves the schedule on."""
-        skip = self.ticks.wake()
-        if skip:
-            self._t0_wall += skip
-            self.outbox.post("warning", f"plant stalled {self.ticks.over_ns * 1e-6:.1f} ms: schedule moved "
-                             f"on by {skip * 1e-6:.0f} ms", {"kind": "stall", "t_s": self.sim.t_s,
-                             "late_s": self.ticks.over_ns * 1e-9, "skipped_s": skip * 1e-9})
+    def _sample_lockstep(self, k: int, gap: float) -> bool:
+        """Once per sample (lockstep): publish, wait for the command (or the timeout, counted)."""
+        p0 = time.monotonic_ns()
+        self.pub_gap.publish(self._gap_buf.pack(*divmod(self._t0_wall + k * self.period_ns, NS), gap))
+        self._sent(k, gap, p0, time.monotonic_ns())
+        timeout_ns = int(self.v["lockstep_timeout_s"] * 1e9)
+        self._await_command(k, time.monotonic_ns() + timeout_ns)
+        if k == 0 and self.v["wait_for_controller"]:
+            self._hold_sample0(timeout_ns)
+        if not self._flags[k % RING] and not self._stop.is_set():
+            self.timeouts += 1
+        self._publish_state()
+        return True
 
     def _sample(self, k: int) -> float:
         """Once per sample: integrate [t_{k-1}, t_k], apply queued changes, measure sample k."""
@@ -264,113 +251,6 @@ class PlantSimNode(PlantStartup, PlantScenario, PlantStatus, ValidatedNode):
                                  {"kind": e.kind, "t_s": e.t_s, "gap_m": e.gap_m})
             self._ev_i = len(sim.events)
         return gap
-
-    def _record_lateness(self, k: int, late: int) -> None:
-        """Once per sample: wake-up lateness statistics."""
-        self._late.put(late)
-        if "late" in self.probe:
-            self.probe["late"].put(k, late)
-        if late > self.period_ns // 2:
-            self.late_ticks += 1
-        if late > self.max_lateness_ns:
-            self.max_lateness_ns, self.max_lateness_k = late, k
-
-    def _announce_late(self, k: int) -> None:
-        """Rare (at most every LATE_EVERY samples): a command came late (transport only, not the
-        injected delay): the controller holds its evidence over the transient (issue 12)."""
-        late_s = self._late_max * 1e-9 * self._sim_per_wall
-        self._late_max = 0
-        self._late_post_k = k
-        self.outbox.post("info", None, {"kind": "late_command", "t_s": self.sim.t_s, "late_s": late_s})
-
-    def _publish(self, k: int, gap: float) -> None:
-        """Once per sample: gap (and true_state every N) as serialised CDR; nothing allocated."""
-        stamp = self._t0_wall + k * self.period_ns
-        s, ns = divmod(stamp, NS)
-        if self.trace is not None:
-            sim = self.sim
-            self.trace.put(k, stamp, gap, sim.gap_m, sim.current_A)
-        p0 = time.monotonic_ns()
-        self.pub_gap.publish(self._gap_buf.pack(s, ns, gap))
-        p1 = time.monotonic_ns()
-        self._sent_ns = p0
-        if self.probe:
-            self.probe["pub"].put(k, p1 - p0)
-            self.probe["slot"].put(k, k + self.ticks.skipped_ns // self.period_ns)
-        self.published += 1
-        if k % self._state_every == 0:  # packed now (the state at t_k), sent after the command
-            sim = self.sim
-            self._state_buf.pack(s, ns, sim.gap_m, sim.vel_m_s, sim.current_A)
-            self._state_due = True
-
-    def _publish_state(self) -> None:
-        """Once per sample, after the command: the monitoring stream true_state, if due."""
-        if self._state_due:
-            self._state_due = False
-            self.pub_state.publish(self._state_buf.buf)
-
-    def _await_command(self, k: int, until_ns: int) -> None:
-        """Once per sample: wait on the command subscription until sample k is answered or
-        ``until_ns``; every command taken meanwhile is applied (GIL released while waiting)."""
-        mono = time.monotonic_ns
-        while not self._flags[k % RING] and not self._stop.is_set():
-            left = until_ns - mono()
-            if left <= 0:
-                return
-            self.sub_cmd.wait_ns(left)
-            self._drain_commands()
-
-    def _drain_commands(self) -> None:
-        """Take and apply every command waiting (usually one, or none)."""
-        take = self.sub_cmd.take
-        b = take()
-        while b is not None:
-            self._apply_command(b, time.monotonic_ns())
-            b = take()
-
-    def _apply_command(self, b: bytes, now: int) -> None:
-        """Once per command: queue it in the simulator at its arrival offset within the sample."""
-        sec, nsec, current = unpack_command(b)
-        if not self._started or current != current:  # before sample 0 (a warm-up answer), or no effort (NaN)
-            self._warm_answers += current == current
-            return
-        self.commands += 1
-        P = self.period_ns
-        t0 = self.ticks.t0_ns
-        j = (sec * NS + nsec - self._t0_wall + P // 2) // P
-        k = self._k
-        if j < 0:  # a late answer to the warm-up: never applied
-            return
-        if not (0 <= k - j < RING):
-            # answers no recent sample (e.g. the controller's coil-off on a lost peer): in real
-            # time the coil driver applies it like any command; lockstep ignores it
-            self.unmatched += 1
-            if not self.lockstep:
-                lat = (now - (t0 + self.sim.sample * P)) * 1e-9 * self._sim_per_wall
-                self.sim.command(current, lat if lat > 0.0 else 0.0)
-            return
-        first = not self._flags[j % RING]
-        if self.lockstep:
-            if j != k or not first:
-                self.unmatched += 1  # an answer that came after its timeout: ignored
-                return
-            self.sim.command(current, self.lockstep_latency_s)
-        else:
-            lat = (now - (t0 + self.sim.sample * P)) * 1e-9 * self._sim_per_wall
-            self.sim.command(current, lat if lat > 0.0 else 0.0)
-            transport = now - (t0 + j * P)
-            self._lat.put(transport)
-            if transport > self._late_ns and first:
-                self.late_commands += 1
-                self._late_max = max(self._late_max, transport)
-            if first and self.probe:
-                self.probe["lat"].put(j, now - (t0 + j * P))
-                if j == k:
-                    self.probe["rtt"].put(j, now - self._sent_ns)
-                    self.probe["apply"].put(j, time.monotonic_ns() - now)
-        if first:
-            self._flags[j % RING] = 1
-            self.answered += 1
 
     def request_exit(self) -> None:
         """Ask the process to shut down (set by main to its stop event)."""

@@ -34,7 +34,8 @@ class PlantStatus:
              "max_tick_lateness_us": self.max_lateness_ns * 1e-3, "max_tick_lateness_sample": self.max_lateness_k,
              "t_sim_s": sim.t_s, "gap_m": sim.gap_m, "contact": sim.contact or "none",
              "saturated_commands": sim.saturated_commands, "timing": self.timing, "mass_kg": sim.mass_kg,
-             "delay_s": sim.delay_s}
+             "delay_s": sim.delay_s, "hot_path": "native" if self.io else "python",
+             "wake_lead_us": self.ticks.lead_ns * 1e-3}
         late = percentiles_us(self._late.latest(1000))
         lat = percentiles_us(self._lat.since_last())
         d.update({"tick_lateness_p50_us": late["p50"], "tick_lateness_p99_us": late["p99"],

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from gimc_ros.ros.recording import Bag, completeness
-from gimc_ros.sim.ticks import TickSchedule
+from gimc_ros.sim.ticks import LEAD_MAX_NS, LEAD_MIN_NS, TickSchedule
 
 P = 1_000_000
 
@@ -30,8 +30,8 @@ class FakeClock:
         self.t += self.stalls.pop(self.k, 0)
 
 
-def run(clock, n, lead=150_000):
-    ts = TickSchedule(P, lead_ns=lead, clock=clock.now, sleep_until_ns=clock.sleep_until)
+def run(clock, n, lead=150_000, adapt=False):
+    ts = TickSchedule(P, lead_ns=lead, clock=clock.now, sleep_until_ns=clock.sleep_until, adapt=adapt)
     ts.start(10 * P)
     out = []
     for _ in range(n):
@@ -66,6 +66,38 @@ def test_a_stall_moves_the_schedule_on_by_whole_periods_and_is_counted():
 def test_a_late_wake_below_the_stall_limit_is_not_a_skip():
     ts, out = run(FakeClock({2: 4_000_000 + 150_000}), 4)
     assert ts.skips == 0 and out[2][3] == pytest.approx(4_000_000, abs=5000)  # late, counted, not skipped
+
+
+class JitterClock(FakeClock):
+    """Every sleep wakes late by a draw from ``late_ns`` (a wake-up's lateness on a VM)."""
+
+    def __init__(self, late_ns):
+        super().__init__()
+        self.late = iter(late_ns)
+
+    def sleep_until(self, deadline):
+        self.t = max(self.t, deadline) + int(next(self.late))
+
+
+def test_the_lead_settles_where_about_5_percent_of_wake_ups_are_late():
+    rng = np.random.default_rng(3)
+    late = 30_000 + rng.exponential(10_000, 40_000)  # p95 = 30 + 30 = 60 us
+    ts, out = run(JitterClock(late), 20_000, adapt=True)
+    tail = out[10_000:]
+    share = np.mean([d > 2_500 for *_, d in tail])  # published after its deadline (not a fake-clock read)
+    assert 0.02 < share < 0.10, share
+    assert 45_000 < ts.lead_ns < 80_000, ts.lead_ns  # from 150 us down to about the p95
+    assert all(skip == 0 for _, _, skip, _ in out)
+
+
+def test_the_lead_stays_within_its_bounds_and_a_stall_does_not_move_it():
+    ts, _ = run(FakeClock(), 3_000, adapt=True)  # never late: down to the floor
+    assert ts.lead_ns == LEAD_MIN_NS
+    ts, _ = run(JitterClock([900_000] * 3_000), 3_000, adapt=True)  # always 0.9 ms late: up to the cap
+    assert ts.lead_ns == min(LEAD_MAX_NS, P // 2)
+    clock = FakeClock({3: 7_300_000})
+    ts, out = run(clock, 5, adapt=True)
+    assert ts.skips == 1 and ts.lead_ns == 150_000 - 4 * 100  # four on-time wake-ups; the stall left it alone
 
 
 def _bag(gap_stamps, cmd_stamps, residuals):

@@ -113,3 +113,35 @@ def test_native_reset_matches(design, lib):
     a, b = py.step(5.01e-3), c.step(5.01e-3)
     assert (a.current_A, a.residual_f) == (b[0], b[1])
     c.close()
+
+
+# ------------------------------------------------------------------ the plant's C command parser
+def _joint_states():
+    from sensor_msgs.msg import JointState
+
+    def js(sec=0, frame="", name=(), pos=(), vel=(), eff=()):
+        m = JointState(name=list(name), position=list(pos), velocity=list(vel), effort=list(eff))
+        m.header.stamp.sec, m.header.frame_id = sec, frame
+        return m
+    return [js(3, eff=[0.75], name=["coil"]), js(9, "base", ["a", "coil2"], [1.0, 2.0], [], [3.0, 4.0]),
+            js(1, "x" * 13, ["coil"], [], [0.5], [-1.25]), js(2, name=["coil"]), js(4, "abc", [], [], [], [2.5]),
+            js(5, "", ["a", "bb", "ccc"], [1.0, 2.0, 3.0], [4.0, 5.0, 6.0], [7.0, 8.0, 9.0])]
+
+
+def test_plant_command_parser_matches_unpack_command():
+    """plantio.c reads effort[0] of any JointState layout as cdr.unpack_command does (the fast
+    60-byte path and the general parser), NaN with no effort, and never reads past a truncation."""
+    from rclpy.serialization import serialize_message
+
+    from gimc_ros.ros import cdr, plant_native
+
+    lib = plant_native.load()
+    msgs = [bytes(cdr.JointStatePacker("coil").pack(3, 4, 0.75))] + [serialize_message(m) for m in _joint_states()]
+    for b in msgs:
+        want = cdr.unpack_command(b)[2]
+        got = lib.pio_effort0(b, len(b))
+        assert got == want or (math.isnan(got) and math.isnan(want)), (b, got, want)
+    long = serialize_message(_joint_states()[-1])
+    for cut in range(12, len(long) - 1):  # every truncation: NaN or a value that is in the message
+        v = lib.pio_effort0(long[:cut], cut)
+        assert math.isnan(v) or v in (7.0,), (cut, v)

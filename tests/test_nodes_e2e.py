@@ -297,7 +297,8 @@ def test_params_files_apply_in_any_namespace(nodes, probe, tmp_path):
 
 
 # ------------------------------------------------------------------------------------ (e)
-def test_realtime_1khz_every_sample_published_and_answered(nodes, probe, tmp_path):
+@pytest.mark.parametrize("hot_path", ["native", "python"])
+def test_realtime_1khz_every_sample_published_and_answered(nodes, probe, tmp_path, hot_path):
     """Real time at 1 kHz: the sample accounting holds, however loaded the machine is.
 
     Three consecutive ~5 s windows of one run: in each, the samples the plant published plus the
@@ -306,7 +307,7 @@ def test_realtime_1khz_every_sample_published_and_answered(nodes, probe, tmp_pat
     keeps answering. Rates and latencies are figures, printed here and measured by gimc bench
     (on these shared 2-core machines a window at 99.9 % is usual, but a VM stall of 0.1-0.3 s is
     not a defect of the loop)."""
-    rt = ("-p", "rt_priority:=20")
+    rt = ("-p", "rt_priority:=20", "-p", f"hot_path:={hot_path}")  # both nodes: both paths in turn
     start_pair(nodes, plant_args=("-p", "timing:=realtime", "-p", "true_state_every:=20", *rt),
                ctl_args=rt)
     probe.wait_sim(1.0, timeout=60, procs=nodes)
@@ -343,6 +344,7 @@ def test_realtime_1khz_every_sample_published_and_answered(nodes, probe, tmp_pat
         assert abs(slots - w["expected"]) <= 0.01 * w["expected"] + 20, figures
         assert 0 < w["answered"] <= w["published"] + 1, figures  # + the sample in flight at a snapshot
     _, last = probe.diag["/plant_sim"][n0 + 15]
+    assert last["hot_path"] == c["hot_path"] == hot_path, (last, c)  # no silent fallback
     assert last["answered"] <= last["published"], figures  # totals: never an answer before its sample
     # the only commands that answer no sample are the controller's coil-off on a lost peer
     # (a VM stall longer than lost_peer_timeout_s)

@@ -43,7 +43,8 @@ EXPECTED = {
 }
 CHOICES = {"timing": {"realtime", "lockstep"}, "mode": {"auto", "k0", "k"},
            "switch_init": {"running", "q_reset", "k_reset", "bumpless"}, "detector": {"combined", "residual"},
-           "rule": {"memoryless", "latched", "hysteresis", "backoff", "evidence"}}
+           "rule": {"memoryless", "latched", "hysteresis", "backoff", "evidence"},
+           "hot_path": {"native", "python"}}  # both nodes
 
 
 def specs():
@@ -73,9 +74,11 @@ def test_range_matches_the_independent_table_at_both_boundaries(node, name):
 
 @pytest.mark.parametrize("name", sorted(CHOICES))
 def test_choices_match(name):
-    both = {**specs()["plant_sim"], **specs()["controller"]}
-    assert set(both[name].choices) == CHOICES[name]
-    assert both[name].check("nope") is not None
+    assert any(name in specs()[node] for node in ("plant_sim", "controller")), name
+    for node in ("plant_sim", "controller"):
+        if name in specs()[node]:
+            assert set(specs()[node][name].choices) == CHOICES[name], node
+            assert specs()[node][name].check("nope") is not None
 
 
 def test_descriptors_say_exactly_what_the_validators_accept():

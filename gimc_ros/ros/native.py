@@ -59,13 +59,13 @@ def _prefixes() -> list[Path]:
     return [p for p in dict.fromkeys(out) if (p / "include" / "rcl").is_dir()]
 
 
-def _build(out: Path) -> None:
+def _build(out: Path, source: Path) -> None:
     prefixes = _prefixes()
     if not prefixes:
         raise NativeUnavailable(f"no rcl headers under {sys.prefix}/include or $AMENT_PREFIX_PATH")
     incs = [f"-I{d}" for p in prefixes for d in sorted(glob.glob(str(p / "include" / "*"))) if os.path.isdir(d)]
     libs = [a for p in prefixes for a in (f"-L{p / 'lib'}", f"-Wl,-rpath,{p / 'lib'}")]
-    cmd = ["gcc", "-O2", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math", "-o", str(out), str(SOURCE),
+    cmd = ["gcc", "-O2", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math", "-o", str(out), str(source),
            *incs, *libs, "-lrcl", "-lrcutils", "-lrmw", "-lpthread", "-lm"]
     try:
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
@@ -75,11 +75,31 @@ def _build(out: Path) -> None:
         raise NativeUnavailable(f"gcc exited {r.returncode}: {r.stderr.strip()[-1500:]}")
 
 
-def library_path() -> Path:
+def library_path(source: Path = SOURCE) -> Path:
     """Where the built library of this source and interpreter lives (built by :func:`load`)."""
-    key = hashlib.sha1(SOURCE.read_bytes() + sys.prefix.encode() + sys.version.encode()).hexdigest()[:16]
+    key = hashlib.sha1(source.read_bytes() + sys.prefix.encode() + sys.version.encode()).hexdigest()[:16]
     cache = Path(os.environ.get("GIMC_NATIVE_CACHE") or Path.home() / ".cache" / "gimc_ros")
-    return cache / f"hotloop-{key}.so"
+    return cache / f"{source.stem}-{key}.so"
+
+
+def build_and_load(source: Path) -> ctypes.CDLL:
+    """The library of ``source`` (gcc on first use, then cached), loaded; NativeUnavailable with
+    the reason. Used for hotloop.c here and plantio.c (:mod:`gimc_ros.ros.plant_native`)."""
+    path = library_path(source)
+    if not path.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(suffix=".so", dir=path.parent)
+        os.close(fd)
+        try:
+            _build(Path(tmp), source)
+            os.replace(tmp, path)  # atomic: processes building at once each write their own
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+    try:
+        return ctypes.CDLL(str(path))
+    except OSError as e:
+        raise NativeUnavailable(f"cannot load {path}: {e}") from e
 
 
 _LIB = None
@@ -91,21 +111,7 @@ def load() -> ctypes.CDLL:
     global _LIB
     if _LIB is not None:
         return _LIB
-    path = library_path()
-    if not path.exists():
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(suffix=".so", dir=path.parent)
-        os.close(fd)
-        try:
-            _build(Path(tmp))
-            os.replace(tmp, path)  # atomic: processes building at once each write their own
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-    try:
-        lib = ctypes.CDLL(str(path))
-    except OSError as e:
-        raise NativeUnavailable(f"cannot load {path}: {e}") from e
+    lib = build_and_load(SOURCE)
     _declare(lib)
     lib.gh_dgemv = _dgemv_address()
     _self_check(lib)

@@ -1,0 +1,81 @@
+"""The plant's native I/O: ``gimc_ros/ros/plantio.c`` built, loaded and called once per sample.
+
+:class:`PlantIO` wraps rclpy's own gap publisher and command subscription (their rcl pointers);
+:meth:`PlantIO.cycle` sleeps to the tick, publishes the gap on t_k and waits for the command in
+one foreign call (GIL released), and leaves what it took in :attr:`PlantIO.out`. The simulator
+and everything else of the plant stay Python (``plant_sim_node``).
+"""
+from __future__ import annotations
+
+import ctypes
+from pathlib import Path
+
+from .native import NativeUnavailable, build_and_load
+
+SOURCE = Path(__file__).with_name("plantio.c")
+MAX_CMDS = 32  #: plantio.c MAX_CMDS
+STALLED = 1  #: pio_cycle: woke later than stall_ns after the deadline, nothing published
+
+
+class Out(ctypes.Structure):
+    """plantio.c pio_out_t: what the last call took and measured."""
+
+    _fields_ = [("woke_ns", ctypes.c_int64), ("pub0_ns", ctypes.c_int64), ("pub1_ns", ctypes.c_int64),
+                ("n", ctypes.c_int64), ("got", ctypes.c_int64), ("dropped", ctypes.c_int64),
+                ("sec", ctypes.c_int64 * MAX_CMDS), ("nsec", ctypes.c_int64 * MAX_CMDS),
+                ("arrival_ns", ctypes.c_int64 * MAX_CMDS), ("current", ctypes.c_double * MAX_CMDS)]
+
+
+_LIB = None
+
+
+def load() -> ctypes.CDLL:
+    """Build (once per source and interpreter) and load plantio.c; NativeUnavailable otherwise."""
+    global _LIB
+    if _LIB is None:
+        lib = build_and_load(SOURCE)
+        vp, i64 = ctypes.c_void_p, ctypes.c_int64
+        sig = {"pio_new": ([], vp), "pio_free": ([vp], None),
+               "pio_attach": ([vp, vp, vp, vp, ctypes.c_char_p, ctypes.c_int, ctypes.c_int, ctypes.POINTER(Out)],
+                              ctypes.c_int),
+               "pio_cycle": ([vp, i64, i64, i64, ctypes.c_int32, ctypes.c_uint32, ctypes.c_float, i64], ctypes.c_int),
+               "pio_take": ([vp], ctypes.c_int), "pio_effort0": ([ctypes.c_char_p, i64], ctypes.c_double)}
+        for name, (args, res) in sig.items():
+            fn = getattr(lib, name)
+            fn.argtypes, fn.restype = args, res
+        _LIB = lib
+    return _LIB
+
+
+class PlantIO:
+    """The gap publisher and command subscription of the plant's loop thread, driven from C."""
+
+    def __init__(self, ctx, sub, pub, range_packer):
+        self.lib = load()
+        self.h = self.lib.pio_new()
+        if not self.h:
+            raise NativeUnavailable("pio_new: out of memory")
+        self.out = Out()
+        tmpl = bytes(range_packer.buf)
+        r = self.lib.pio_attach(self.h, ctx.pointer, sub.pointer, pub.pointer, tmpl, len(tmpl), range_packer.off_range,
+                                ctypes.byref(self.out))
+        if r != 0:
+            self.close()
+            raise NativeUnavailable(f"pio_attach failed ({r})")
+        self._cycle = self.lib.pio_cycle
+        self._take = self.lib.pio_take
+
+    def cycle(self, wake_ns: int, deadline_ns: int, stall_ns: int, sec: int, nsec: int, gap_m: float,
+              until_ns: int) -> int:
+        """Once per sample: sleep, publish on the deadline, wait for its command (see plantio.c).
+        0, :data:`STALLED` (nothing published), or a negative error (rclpy shut down)."""
+        return self._cycle(self.h, wake_ns, deadline_ns, stall_ns, sec, nsec, gap_m, until_ns)
+
+    def take(self) -> int:
+        """The commands waiting now, without waiting (into :attr:`out`)."""
+        return self._take(self.h)
+
+    def close(self) -> None:
+        if self.h:
+            self.lib.pio_free(self.h)
+            self.h = None

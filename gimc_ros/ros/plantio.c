@@ -1,0 +1,177 @@
+/* The plant's 1 kHz I/O in C (issue 10): one call per sample, without the GIL.
+ *
+ * pio_cycle(): sleep to the tick's wake-up instant (absolute, CLOCK_MONOTONIC), busy-wait the
+ * last microseconds to the deadline t_k, patch the stamp and the gap into the serialised
+ * sensor_msgs/Range template (gimc_ros/ros/cdr.py RangePacker), publish it, then wait on the
+ * command subscription (an rcl wait set of its own) until the command echoing t_k arrives or
+ * ``until_ns``, taking every command meanwhile: stamp, effort[0] and the arrival instant go to
+ * the caller's pio_out_t. The simulator stays Python (plant_sim_node.node): it applies what was
+ * taken and integrates the sample after the call. A wake-up later than ``stall_ns`` after the
+ * deadline returns PIO_STALLED before anything is published: the caller moves its schedule on
+ * and calls again with the new deadline and stamp.
+ *
+ * Endpoints are rclpy's own (their rcl pointers); nothing here allocates after pio_attach,
+ * logs or blocks but in the sleep and the wait. */
+#define _GNU_SOURCE
+#include <rcl/rcl.h>
+#include <rcl/error_handling.h>
+#include <rmw/serialized_message.h>
+#include <errno.h>
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+#include <time.h>
+
+#define NS 1000000000LL
+#define MAX_CMDS 32
+#define JS_SIZE 60
+#define JS_OFF_EFFORT 52
+enum { PIO_OK = 0, PIO_STALLED = 1, PIO_STOPPED = -3 };
+
+/* What one call took and measured (a ctypes Structure on the Python side: plant_native.Out). */
+typedef struct {
+  int64_t woke_ns, pub0_ns, pub1_ns;  /* wake-up, publish call start and end (monotonic) */
+  int64_t n;                          /* commands taken */
+  int64_t got;                        /* 1 if the command echoing the stamp was among them */
+  int64_t dropped;                    /* commands beyond MAX_CMDS in one call, and runts (a count) */
+  int64_t sec[MAX_CMDS], nsec[MAX_CMDS], arrival_ns[MAX_CMDS];
+  double current[MAX_CMDS];           /* effort[0]; NaN: no effort */
+} pio_out_t;
+
+typedef struct {
+  rcl_context_t *ctx; rcl_subscription_t *sub; rcl_publisher_t *pub;
+  rcl_wait_set_t ws; int ready;
+  rcl_serialized_message_t rx, m_gap;
+  uint8_t gap[256]; size_t off_range;
+  pio_out_t *out;
+} pio_t;
+
+static int64_t mono_ns(void) { struct timespec t; clock_gettime(CLOCK_MONOTONIC, &t); return t.tv_sec * NS + t.tv_nsec; }
+
+static void sleep_until(int64_t t) {
+  struct timespec ts = {t / NS, t % NS};
+  while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &ts, NULL) == EINTR) {}
+}
+
+static uint32_t u32_at(const uint8_t *b, size_t off) { uint32_t v; memcpy(&v, b + off, 4); return v; }
+static size_t align(size_t off, size_t n) { return 4 + (off - 4 + n - 1) / n * n; }  /* CDR origin at byte 4 */
+
+/* effort[0] of any serialised JointState (cdr.unpack_command: the 60-byte fast path, else the
+ * general layout); NaN when there is none or the message is malformed. */
+static double effort0(const uint8_t *b, size_t len) {
+  double e = NAN;
+  if (len == JS_SIZE && b[36] == 0 && b[40] == 0 && b[44] == 1) { memcpy(&e, b + JS_OFF_EFFORT, 8); return e; }
+  size_t off = 12;
+  if (off + 4 > len) return NAN;
+  off = align(off + 4 + u32_at(b, off), 4);  /* frame_id */
+  if (off + 4 > len) return NAN;
+  uint32_t names = u32_at(b, off); off += 4;
+  for (uint32_t i = 0; i < names; i++) {
+    if (off + 4 > len) return NAN;
+    off = align(off + 4 + u32_at(b, off), 4);
+  }
+  for (int s = 0; s < 3; s++) {  /* position, velocity, effort */
+    off = align(off, 4);
+    if (off + 4 > len) return NAN;
+    uint32_t n = u32_at(b, off); off += 4;
+    if (n) off = align(off, 8);
+    if (n > len || off + 8 * (size_t)n > len) return NAN;
+    if (s == 2 && n) memcpy(&e, b + off, 8);
+    off += 8 * (size_t)n;
+  }
+  return e;
+}
+
+/* Take every waiting command into out; 1 if one echoes want_ns. */
+static int take_all(pio_t *h, int64_t want_ns) {
+  pio_out_t *o = h->out;
+  int got = 0;
+  for (;;) {
+    rmw_message_info_t info;
+    if (rcl_take_serialized_message(h->sub, &h->rx, &info, NULL) != RCL_RET_OK) { rcutils_reset_error(); break; }
+    int64_t now = mono_ns();
+    const uint8_t *b = h->rx.buffer; size_t len = h->rx.buffer_length;
+    if (len < 12 || o->n >= MAX_CMDS) { o->dropped++; continue; }  /* a runt, or a flood */
+    int32_t sec; uint32_t nsec;
+    memcpy(&sec, b + 4, 4); memcpy(&nsec, b + 8, 4);
+    int64_t i = o->n++;
+    o->sec[i] = sec; o->nsec[i] = nsec; o->arrival_ns[i] = now; o->current[i] = effort0(b, len);
+    if ((int64_t)sec * NS + nsec == want_ns) got = 1;
+  }
+  return got;
+}
+
+/* Wait until a command echoing want_ns was taken or until_ns (no wait if until_ns has passed). */
+static int wait_command(pio_t *h, int64_t want_ns, int64_t until_ns) {
+  pio_out_t *o = h->out;
+  o->got = take_all(h, want_ns);
+  while (!o->got) {
+    int64_t left = until_ns - mono_ns();
+    if (left <= 0) break;
+    rcl_wait_set_clear(&h->ws);
+    rcl_wait_set_add_subscription(&h->ws, h->sub, NULL);
+    rcl_ret_t r = rcl_wait(&h->ws, left);
+    if (r != RCL_RET_OK && r != RCL_RET_TIMEOUT) {
+      rcutils_reset_error();
+      if (!rcl_context_is_valid(h->ctx)) return PIO_STOPPED;
+      break;
+    }
+    o->got = take_all(h, want_ns);
+  }
+  return PIO_OK;
+}
+
+pio_t *pio_new(void) { return calloc(1, sizeof(pio_t)); }
+
+void pio_free(pio_t *h) {
+  if (!h) return;
+  if (h->ready) { rcl_wait_set_fini(&h->ws); rmw_serialized_message_fini(&h->rx); }
+  free(h);
+}
+
+/* The endpoints, the Range template (its range field at off_range) and where results go. */
+int pio_attach(pio_t *h, void *ctx, void *sub, void *pub, const uint8_t *tmpl, int len, int off_range, pio_out_t *out) {
+  if (len > (int)sizeof h->gap || off_range < 12 || off_range + 4 > len) return -1;
+  h->ctx = ctx; h->sub = sub; h->pub = pub; h->out = out;
+  memcpy(h->gap, tmpl, (size_t)len); h->off_range = (size_t)off_range;
+  rcl_allocator_t al = rcl_get_default_allocator();
+  h->m_gap.buffer = h->gap; h->m_gap.buffer_length = h->m_gap.buffer_capacity = (size_t)len; h->m_gap.allocator = al;
+  h->rx = rmw_get_zero_initialized_serialized_message();
+  if (rmw_serialized_message_init(&h->rx, 1024, &al) != RMW_RET_OK) return -2;
+  h->ws = rcl_get_zero_initialized_wait_set();
+  rcl_ret_t r = rcl_wait_set_init(&h->ws, 1, 0, 0, 0, 0, 0, h->ctx, al);
+  if (r != RCL_RET_OK) { rcutils_reset_error(); rmw_serialized_message_fini(&h->rx); return (int)r; }
+  h->ready = 1;
+  return 0;
+}
+
+/* Once per sample (real time): sleep to wake_ns; PIO_STALLED if that was more than stall_ns
+ * after deadline_ns; else spin to deadline_ns, publish (stamp sec/nsec, range gap_m), and wait
+ * for the command echoing the stamp until until_ns. */
+int pio_cycle(pio_t *h, int64_t wake_ns, int64_t deadline_ns, int64_t stall_ns, int32_t sec, uint32_t nsec,
+              float gap_m, int64_t until_ns) {
+  pio_out_t *o = h->out;
+  o->n = 0; o->got = 0;
+  if (!h->ready) return -1;
+  sleep_until(wake_ns);
+  int64_t now = mono_ns();
+  o->woke_ns = now;
+  if (now - deadline_ns > stall_ns) return PIO_STALLED;
+  while (now < deadline_ns) now = mono_ns();
+  memcpy(h->gap + 4, &sec, 4); memcpy(h->gap + 8, &nsec, 4); memcpy(h->gap + h->off_range, &gap_m, 4);
+  o->pub0_ns = now;
+  rcl_publish_serialized_message(h->pub, &h->m_gap, NULL);
+  o->pub1_ns = mono_ns();
+  return wait_command(h, (int64_t)sec * NS + nsec, until_ns);
+}
+
+/* Take what is waiting, without waiting (commands that came after the last cycle's wait). */
+int pio_take(pio_t *h) {
+  h->out->n = 0;
+  h->out->got = 0;
+  return h->ready ? wait_command(h, -1, 0) : -1;
+}
+
+/* The command parser alone (tests/test_native.py against cdr.unpack_command). */
+double pio_effort0(const uint8_t *b, int64_t len) { return len < 12 ? NAN : effort0(b, (size_t)len); }

@@ -1,0 +1,191 @@
+"""The plant's per-sample I/O: publish the gap on t_k, wait for the command, apply it.
+
+Two paths with one timing model. ``hot_path: native`` (the real-time default):
+:class:`gimc_ros.ros.plant_native.PlantIO` sleeps, publishes and waits in one C call without the
+GIL. ``python`` (and lockstep): :class:`gimc_ros.ros.hotpath.HotReader`/``HotWriter`` and
+:class:`gimc_ros.sim.ticks.TickSchedule`. Either way the simulator is Python: the commands taken
+are applied here at their arrival offsets, and the node integrates the next sample right after.
+"""
+from __future__ import annotations
+
+import time
+
+from gimc_ros.ros.cdr import unpack_command
+from gimc_ros.ros.plant_native import STALLED
+from gimc_ros.sim.ticks import ADVANCE_LEAD_NS
+
+NS = 1_000_000_000
+RING = 4096  #: samples of history kept for answered flags and latency statistics
+LATE_EVERY = 10  #: late_command events: at most one per this many samples (the largest since the last)
+
+
+class PlantHotPath:
+    """Mixed into :class:`plant_sim_node.node.PlantSimNode` (its loop thread)."""
+
+    io = None  #: the PlantIO, when hot_path is native (real time) and it loaded
+
+    def _init_io(self) -> None:
+        """At construction: the native I/O, or a WARN and the Python path (the reason logged)."""
+        if self.v["hot_path"] != "native" or self.lockstep:
+            return
+        try:
+            from gimc_ros.ros.plant_native import PlantIO
+
+            self.io = PlantIO(self.context.handle, self.sub_cmd.handle, self.pub_gap.pub.handle, self._gap_buf)
+        except Exception as e:  # noqa: BLE001 - NativeUnavailable, or an rcl error: say why, run Python
+            self.get_logger().warning(f"hot_path native unavailable, the Python path runs instead: {e}")
+            return
+        self.get_logger().info("hot path: native (C, without the GIL)")
+
+    # ---------------------------------------------------------------- one real-time sample
+    def _sample_native(self, k: int, gap: float) -> bool:
+        """Once per sample: sleep, publish sample k on t_k, wait for its command (one C call),
+        then apply what came. False if rclpy shut down under the call."""
+        io, ticks, out, P = self.io, self.ticks, self.io.out, self.period_ns
+        while True:
+            dl = ticks.deadline_ns(k)
+            s, ns = divmod(self._t0_wall + k * P, NS)
+            rc = io.cycle(ticks.wake_ns(), dl, ticks.stall_ns, s, ns, gap, dl + P - ADVANCE_LEAD_NS)
+            skip = ticks.woke(out.woke_ns)
+            if rc != STALLED:
+                break
+            self._stalled(skip)
+        if rc < 0:
+            return False
+        over = ticks.over_ns
+        self._record_lateness(k, over if over > ticks.stall_ns else out.pub0_ns - dl)
+        self._sent(k, gap, out.pub0_ns, out.pub1_ns)
+        for i in range(out.n):
+            self._apply(out.sec[i], out.nsec[i], out.current[i], out.arrival_ns[i])
+        self._after_command(k)
+        return True
+
+    def _sample_python(self, k: int, gap: float) -> bool:
+        """Once per sample: the same in Python (GIL released in the sleep and the wait only)."""
+        ticks = self.ticks
+        skip = ticks.wake()
+        if skip:
+            self._stalled(skip)
+        self._record_lateness(k, ticks.spin_to_deadline())
+        p0 = time.monotonic_ns()
+        self.pub_gap.publish(self._gap_buf.pack(*divmod(self._t0_wall + k * self.period_ns, NS), gap))
+        self._sent(k, gap, p0, time.monotonic_ns())
+        self._await_command(k, ticks.deadline_ns(k + 1) - ADVANCE_LEAD_NS)
+        self._after_command(k)
+        return True
+
+    def _stalled(self, skip: int) -> None:
+        """Rare: this process stalled; the schedule moved on by ``skip`` ns."""
+        self._t0_wall += skip
+        self.outbox.post("warning", f"plant stalled {self.ticks.over_ns * 1e-6:.1f} ms: schedule moved "
+                         f"on by {skip * 1e-6:.0f} ms", {"kind": "stall", "t_s": self.sim.t_s,
+                         "late_s": self.ticks.over_ns * 1e-9, "skipped_s": skip * 1e-9})
+
+    def _record_lateness(self, k: int, late: int) -> None:
+        """Once per sample: publish lateness statistics."""
+        self._late.put(late)
+        if "late" in self.probe:
+            self.probe["late"].put(k, late)
+        if late > self.period_ns // 2:
+            self.late_ticks += 1
+        if late > self.max_lateness_ns:
+            self.max_lateness_ns, self.max_lateness_k = late, k
+
+    def _sent(self, k: int, gap: float, p0: int, p1: int) -> None:
+        """Once per sample: sample k went out at ``p0`` (the call took until ``p1``): counters,
+        probes, trace, and true_state packed (the state at t_k; sent after the command)."""
+        self._sent_ns = p0
+        if self.probe:
+            self.probe["pub"].put(k, p1 - p0)
+            self.probe["slot"].put(k, k + self.ticks.skipped_ns // self.period_ns)
+        self.published += 1
+        sim = self.sim
+        if self.trace is not None:
+            self.trace.put(k, self._t0_wall + k * self.period_ns, gap, sim.gap_m, sim.current_A)
+        if k % self._state_every == 0:
+            self._state_buf.pack(*divmod(self._t0_wall + k * self.period_ns, NS), sim.gap_m, sim.vel_m_s, sim.current_A)
+            self._state_due = True
+
+    def _after_command(self, k: int) -> None:
+        """Once per sample, after the command: true_state if due, a late command announced."""
+        self._publish_state()
+        if self._late_max and k - self._late_post_k >= LATE_EVERY:
+            self._announce_late(k)
+
+    def _publish_state(self) -> None:
+        """Once per sample, after the command: the monitoring stream true_state, if due."""
+        if self._state_due:
+            self._state_due = False
+            self.pub_state.publish(self._state_buf.buf)
+
+    def _announce_late(self, k: int) -> None:
+        """Rare (at most every LATE_EVERY samples): a command came late (transport only, not the
+        injected delay): the controller holds its evidence over the transient (issue 12)."""
+        late_s = self._late_max * 1e-9 * self._sim_per_wall
+        self._late_max = 0
+        self._late_post_k = k
+        self.outbox.post("info", None, {"kind": "late_command", "t_s": self.sim.t_s, "late_s": late_s})
+
+    # ---------------------------------------------------------------- commands (Python path)
+    def _await_command(self, k: int, until_ns: int) -> None:
+        """Once per sample: wait on the command subscription until sample k is answered or
+        ``until_ns``; every command taken meanwhile is applied (GIL released while waiting)."""
+        mono = time.monotonic_ns
+        while not self._flags[k % RING] and not self._stop.is_set():
+            left = until_ns - mono()
+            if left <= 0:
+                return
+            self.sub_cmd.wait_ns(left)
+            self._drain_commands()
+
+    def _drain_commands(self) -> None:
+        """Take and apply every command waiting (usually one, or none)."""
+        take = self.sub_cmd.take
+        b = take()
+        while b is not None:
+            self._apply(*unpack_command(b), time.monotonic_ns())
+            b = take()
+
+    def _apply(self, sec: int, nsec: int, current: float, now: int) -> None:
+        """Once per command: queue it in the simulator at its arrival offset ``now`` within the
+        sample (lockstep: at lockstep_latency_s)."""
+        if not self._started or current != current:  # before sample 0 (a warm-up answer), or no effort (NaN)
+            self._warm_answers += current == current
+            return
+        self.commands += 1
+        P = self.period_ns
+        t0 = self.ticks.t0_ns
+        j = (sec * NS + nsec - self._t0_wall + P // 2) // P
+        k = self._k
+        if j < 0:  # a late answer to the warm-up: never applied
+            return
+        if not (0 <= k - j < RING):
+            # answers no recent sample (e.g. the controller's coil-off on a lost peer): in real
+            # time the coil driver applies it like any command; lockstep ignores it
+            self.unmatched += 1
+            if not self.lockstep:
+                lat = (now - (t0 + self.sim.sample * P)) * 1e-9 * self._sim_per_wall
+                self.sim.command(current, lat if lat > 0.0 else 0.0)
+            return
+        first = not self._flags[j % RING]
+        if self.lockstep:
+            if j != k or not first:
+                self.unmatched += 1  # an answer that came after its timeout: ignored
+                return
+            self.sim.command(current, self.lockstep_latency_s)
+        else:
+            lat = (now - (t0 + self.sim.sample * P)) * 1e-9 * self._sim_per_wall
+            self.sim.command(current, lat if lat > 0.0 else 0.0)
+            transport = now - (t0 + j * P)
+            self._lat.put(transport)
+            if transport > self._late_ns and first:
+                self.late_commands += 1
+                self._late_max = max(self._late_max, transport)
+            if first and self.probe:
+                self.probe["lat"].put(j, transport)
+                if j == k:
+                    self.probe["rtt"].put(j, now - self._sent_ns)
+                    self.probe["apply"].put(j, time.monotonic_ns() - now)
+        if first:
+            self._flags[j % RING] = 1
+            self.answered += 1
