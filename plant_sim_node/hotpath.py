@@ -52,11 +52,13 @@ class PlantHotPath:
             self._stalled(skip)
         if rc < 0:
             return False
+        self._sent(k, out.pub0_ns, out.pub1_ns)
+        sec, nsec, cur, arr = out.sec, out.nsec, out.current, out.arrival_ns
+        for i in range(out.n):  # the commands before the bookkeeping: "apply" is arrival -> applied
+            self._apply(sec[i], nsec[i], cur[i], arr[i])
         over = ticks.over_ns
         self._record_lateness(k, over if over > ticks.stall_ns else out.pub0_ns - dl)
-        self._sent(k, gap, out.pub0_ns, out.pub1_ns)
-        for i in range(out.n):
-            self._apply(out.sec[i], out.nsec[i], out.current[i], out.arrival_ns[i])
+        self._keep_state(k, gap)
         self._after_command(k)
         return True
 
@@ -69,7 +71,8 @@ class PlantHotPath:
         self._record_lateness(k, ticks.spin_to_deadline())
         p0 = time.monotonic_ns()
         self.pub_gap.publish(self._gap_buf.pack(*divmod(self._t0_wall + k * self.period_ns, NS), gap))
-        self._sent(k, gap, p0, time.monotonic_ns())
+        self._sent(k, p0, time.monotonic_ns())
+        self._keep_state(k, gap)
         self._await_command(k, ticks.deadline_ns(k + 1) - ADVANCE_LEAD_NS)
         self._after_command(k)
         return True
@@ -91,14 +94,17 @@ class PlantHotPath:
         if late > self.max_lateness_ns:
             self.max_lateness_ns, self.max_lateness_k = late, k
 
-    def _sent(self, k: int, gap: float, p0: int, p1: int) -> None:
-        """Once per sample: sample k went out at ``p0`` (the call took until ``p1``): counters,
-        probes, trace, and true_state packed (the state at t_k; sent after the command)."""
+    def _sent(self, k: int, p0: int, p1: int) -> None:
+        """Once per sample: sample k went out at ``p0`` (the call took until ``p1``)."""
         self._sent_ns = p0
+        self.published += 1
         if self.probe:
             self.probe["pub"].put(k, p1 - p0)
             self.probe["slot"].put(k, k + self.ticks.skipped_ns // self.period_ns)
-        self.published += 1
+
+    def _keep_state(self, k: int, gap: float) -> None:
+        """Once per sample: the trace row and true_state packed (the state at t_k: nothing has
+        been integrated since; sent after the command)."""
         sim = self.sim
         if self.trace is not None:
             self.trace.put(k, self._t0_wall + k * self.period_ns, gap, sim.gap_m, sim.current_A)

@@ -55,7 +55,7 @@ def _commands(kind: str, duration: float, rate: float, tmp: Path, hot_path: str 
         ctl = [py, "-m", "controller_node", "--stats-out", str(tmp / "ctl.json"),
                "--ros-args", "-p", rt, "-p", f"hot_path:={hot_path}"]
         plant = [py, "-m", "plant_sim_node", "--stats-out", str(tmp / "plant.json"),
-                 "--duration", str(duration), "--ros-args", "-p", f"rate_hz:={rate}", "-p", rt]
+                 "--duration", str(duration), "--ros-args", "-p", f"rate_hz:={rate}", "-p", rt, "-p", f"hot_path:={hot_path}"]
     return ctl, plant
 
 

@@ -105,6 +105,7 @@ def add_subcommands(sub) -> None:
     p.add_argument("--floor", default=str(DEFAULT_FLOOR), help="the C floor's run.sh (skipped if missing)")
     p.add_argument("--no-baseline", action="store_true", help="skip the plain-rclpy baseline")
     p.add_argument("--hot-path", choices=("native", "python"), default="native",
-                   help="the controller's measurement -> command path (its hot_path parameter)")
+                   help="both nodes' hot_path parameter: the controller's measurement -> command path and the "
+                   "plant's sleep -> publish -> wait")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)
