@@ -12,7 +12,6 @@ import time
 
 from gimc_ros.ros.cdr import unpack_command
 from gimc_ros.ros.plant_native import STALLED
-from gimc_ros.sim.ticks import ADVANCE_LEAD_NS
 
 NS = 1_000_000_000
 RING = 4096  #: samples of history kept for answered flags and latency statistics
@@ -45,7 +44,7 @@ class PlantHotPath:
         while True:
             dl = ticks.deadline_ns(k)
             s, ns = divmod(self._t0_wall + k * P, NS)
-            rc = io.cycle(ticks.wake_ns(), dl, ticks.stall_ns, s, ns, gap, dl + P - ADVANCE_LEAD_NS)
+            rc = io.cycle(ticks.wake_ns(), dl, ticks.stall_ns, s, ns, gap, dl + P - ticks.cutoff_ns)
             skip = ticks.woke(out.woke_ns)
             if rc != STALLED:
                 break
@@ -73,7 +72,7 @@ class PlantHotPath:
         self.pub_gap.publish(self._gap_buf.pack(*divmod(self._t0_wall + k * self.period_ns, NS), gap))
         self._sent(k, p0, time.monotonic_ns())
         self._keep_state(k, gap)
-        self._await_command(k, ticks.deadline_ns(k + 1) - ADVANCE_LEAD_NS)
+        self._await_command(k, ticks.deadline_ns(k + 1) - ticks.cutoff_ns)
         self._after_command(k)
         return True
 

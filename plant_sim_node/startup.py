@@ -5,7 +5,6 @@ from __future__ import annotations
 import time
 
 from gimc_ros.sim.realtime import DeadlineSleeper
-from gimc_ros.sim.ticks import ADVANCE_LEAD_NS
 
 NS = 1_000_000_000
 
@@ -58,13 +57,13 @@ class PlantStartup:
             s, ns = divmod(dl + self._wall_minus_mono, NS)
             self.pub_gap.publish(self._gap_buf.pack(s, ns, rest))
             self.warmup_published += 1
-            self.sub_cmd.wait_ns(dl + P - ADVANCE_LEAD_NS - time.monotonic_ns())
+            self.sub_cmd.wait_ns(dl + P - ticks.cutoff_ns - time.monotonic_ns())
             self._drain_commands()
             ticks.advance()
             if time.monotonic() - t_log > 5.0:
                 self.outbox.post("info", "warm-up: waiting for the controller to answer")
                 t_log = time.monotonic()
         dl = ticks.deadline_ns()  # the next slot, if there is still the lead's time before it
-        late = time.monotonic_ns() + ADVANCE_LEAD_NS - dl  # a late warm-up skips slots (counted)
+        late = time.monotonic_ns() + ticks.cutoff_ns - dl  # a late warm-up skips slots (counted)
         self.warmup_skipped = -(-late // P) if late > 0 else 0
         return dl + self.warmup_skipped * P

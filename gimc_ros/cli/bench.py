@@ -15,18 +15,24 @@ def cmd_bench(args) -> int:
     out = Path(args.out)
     if args.sweep:
         rates = [float(r) for r in args.rates.split(",")]
-        rows = sweep(rates, args.duration, args.domain)
+        floor = Path(args.floor) if args.floor and Path(args.floor).exists() else None
+        rows = sweep(rates, args.duration, args.domain, floor, args.hot_path)
         out.mkdir(parents=True, exist_ok=True)
         (out / "sweep.json").write_text(json.dumps(rows, indent=2))
         if args.json:
             print(json.dumps(rows, indent=2))
         else:
-            print("rate Hz   samples  missed deadlines  missed samples  share     latency p99 us  holds")
+            print("rate Hz   samples  missed deadlines  missed samples  share     latency p50/p99 us  holds"
+                  "   floor share  floor rtt p99 us  floor holds")
             for r in rows:
+                lat = f"{fmt(r['latency_p50_us'])}/{fmt(r['latency_p99_us'])}"
+                fl = (f"   {r['floor_missed_share']:.5f}  {fmt(r['floor_rtt_p99_us']):>16s}  {r['floor_holds']}"
+                      if "floor_holds" in r else "   (no floor)")
                 print(f"{r['rate_hz']:7.0f} {r['samples']:9d} {r['missed_deadlines']:17d} {r['missed_samples']:15d}"
-                      f"  {r['missed_share']:.5f}  {fmt(r['latency_p99_us']):>14s}  {r['holds']}")
-            held = [r["rate_hz"] for r in rows if r["holds"]]
-            print(f"highest rate that holds (< 0.1 % missed): {max(held) if held else None} Hz")
+                      f"  {r['missed_share']:.5f}  {lat:>18s}  {str(r['holds']):5s}" + fl)
+            for key, who in (("holds", "ours"), ("floor_holds", "the floor")):
+                held = [r["rate_hz"] for r in rows if r.get(key)]
+                print(f"highest rate that holds (< 0.1 % missed), {who}: {max(held) if held else None} Hz")
         return 0
     res = bench(args.duration, args.rate, args.hog, args.domain, out, Path(args.floor), not args.no_baseline,
                 hot_path=args.hot_path)

@@ -16,9 +16,10 @@ import time
 
 from .realtime import DeadlineSleeper
 
-#: the plant stops waiting for a sample's command this long before the next deadline, to
-#: integrate the sample; a command that arrives later is applied at the next sample instant (an
-#: error of at most this much, for commands already ~0.85 ms late)
+#: at 1 kHz the plant stops waiting for a sample's command this long before the next deadline,
+#: to integrate the sample (at other rates in proportion: :attr:`TickSchedule.cutoff_ns`); a command
+#: that arrives later is applied at the next sample instant (an error of at most this much, for
+#: commands already ~0.85 ms late)
 ADVANCE_LEAD_NS = 150_000
 #: the wake-up lead starts here and adapts within [LEAD_MIN_NS, LEAD_MAX_NS]: clock_nanosleep wakes
 #: 30-100 us late at p50 on these VMs (timer slack 1 ns; measured)
@@ -38,15 +39,20 @@ class TickSchedule:
     ``sleep_until_ns`` are injectable (the tests drive a stall deterministically); ``adapt``
     False keeps the lead fixed."""
 
-    def __init__(self, period_ns: int, lead_ns: int = LEAD_START_NS, stall_ns: int = STALL_NS,
+    def __init__(self, period_ns: int, lead_ns: int | None = None, stall_ns: int = STALL_NS,
                  clock=time.monotonic_ns, sleep_until_ns=None, adapt: bool = True):
+        if lead_ns is None:
+            lead_ns = min(LEAD_START_NS, period_ns // 2)
         if period_ns <= 0 or not (0 <= lead_ns < period_ns):
             raise ValueError(f"period_ns {period_ns} must be > 0 and lead_ns {lead_ns} in [0, period)")
         self.period_ns = period_ns
         self.lead_ns = lead_ns
+        #: stop waiting for a sample's command this long before the next deadline
+        self.cutoff_ns = ADVANCE_LEAD_NS * period_ns // 1_000_000
         self.stall_ns = stall_ns
         self.adapt = adapt
-        self._lead_max = min(LEAD_MAX_NS, period_ns // 2)
+        self._lead_max = max(lead_ns, min(LEAD_MAX_NS, period_ns // 2))
+        self._lead_min = min(LEAD_MIN_NS, lead_ns)
         self._clock = clock
         self._sleep = sleep_until_ns or DeadlineSleeper().sleep_until_ns
         self.t0_ns = 0
@@ -75,7 +81,7 @@ class TickSchedule:
         if over <= self.stall_ns:
             if self.adapt:
                 lead = self.lead_ns + (LEAD_UP_NS if over > 0 else -LEAD_DOWN_NS)
-                self.lead_ns = LEAD_MIN_NS if lead < LEAD_MIN_NS else (self._lead_max if lead > self._lead_max else lead)
+                self.lead_ns = self._lead_min if lead < self._lead_min else (self._lead_max if lead > self._lead_max else lead)
             return 0
         skip = (over // self.period_ns + 1) * self.period_ns
         self.t0_ns += skip
