@@ -270,14 +270,16 @@ def bench(duration: float, rate: float, hog: bool, domain: int, out: Path | None
 
 
 def sweep(rates, duration: float, domain: int, floor: Path | None = None, hot_path: str = "native") -> list[dict]:
-    """Our loop at each rate, then the C floor at the same rate (when ``floor`` exists): a rate
-    holds when under 0.1 % of its samples are missed (a deadline more than half a period late,
-    or a sample never published or never answered)."""
+    """Our loop at each rate, then the C floor at the same rate (when ``floor`` exists). The
+    missed share counts, as the floor does, deadlines more than half a period late and samples
+    not answered within their own period (or never published); a rate holds when under 0.1 %
+    are missed, and holds next to the floor when ours is at most 0.1 points above the floor's."""
     rows = []
     for i, r in enumerate(rates):
         o = run_one("ours", duration, r, domain + 2 * i, hot_path=hot_path)
         o.pop("_series", None)
-        share = (o["missed_samples"] + o["missed_deadlines"]) / max(1, o["expected_samples"])
+        late = o["answered"] - round(o["same_sample_share"] * o["answered"])  # answered, but after their period
+        share = min(1.0, (o["missed_samples"] + late + o["missed_deadlines"]) / max(1, o["expected_samples"]))
         row = {"rate_hz": r, "missed_share": share, "holds": share < 1e-3,
                "latency_p50_us": o["latency_us"]["p50"], "latency_p99_us": o["latency_us"]["p99"],
                "missed_deadlines": o["missed_deadlines"], "missed_samples": o["missed_samples"], "samples": o["samples"],
@@ -287,6 +289,7 @@ def sweep(rates, duration: float, domain: int, floor: Path | None = None, hot_pa
             n = max(1, f.get("samples", 0))
             f_share = (f.get("missed_deadlines", 0) + n - f.get("answered", n)) / n
             row.update({"floor_missed_share": f_share, "floor_holds": f_share < 1e-3,
+                        "holds_next_to_floor": share <= f_share + 1e-3,
                         "floor_rtt_p99_us": f.get("rtt_us", {}).get("p99")})
         rows.append(row)
     return rows

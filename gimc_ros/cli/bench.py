@@ -30,7 +30,8 @@ def cmd_bench(args) -> int:
                       if "floor_holds" in r else "   (no floor)")
                 print(f"{r['rate_hz']:7.0f} {r['samples']:9d} {r['missed_deadlines']:17d} {r['missed_samples']:15d}"
                       f"  {r['missed_share']:.5f}  {lat:>18s}  {str(r['holds']):5s}" + fl)
-            for key, who in (("holds", "ours"), ("floor_holds", "the floor")):
+            for key, who in (("holds", "ours"), ("floor_holds", "the floor"),
+                             ("holds_next_to_floor", "ours within 0.1 points of the floor's share")):
                 held = [r["rate_hz"] for r in rows if r.get(key)]
                 print(f"highest rate that holds (< 0.1 % missed), {who}: {max(held) if held else None} Hz")
         return 0
