@@ -259,6 +259,8 @@ class PlantSimNode(PlantHotPath, PlantStartup, PlantScenario, PlantStatus, Valid
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(timeout=2.0)
+        if self.io is not None and not self._thread.is_alive():  # never under a running C call
+            self.io.close()
         if self.trace is not None:
             self.trace.write(self.trace_out)
 
