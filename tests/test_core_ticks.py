@@ -127,3 +127,21 @@ def test_completeness_finds_dropped_and_mismatched_samples():
     wrong = _bag(stamps, [s + 400_000 for s in stamps], 100)  # commands echo no recorded stamp
     assert completeness(wrong, {"published": 100}, {"published": 100})["commands_echo_recorded_samples"] == 0
     assert np.all(np.diff(whole.stamps_ns("gap")) == P)
+
+
+def test_a_tuned_thread_carries_its_python_name_to_the_os():
+    """ps -L / top -H show the loop threads by name (PR_SET_NAME), truncated to 15 bytes."""
+    import threading
+
+    from gimc_ros.sim.realtime import tune_thread_for_latency
+
+    seen = {}
+
+    def body():
+        tune_thread_for_latency(0)
+        with open(f"/proc/self/task/{threading.get_native_id()}/comm") as f:
+            seen["comm"] = f.read().strip()
+    t = threading.Thread(target=body, name="controller_loop_and_more")
+    t.start()
+    t.join()
+    assert seen["comm"] == "controller_loop"

@@ -8,12 +8,14 @@ import ctypes
 import ctypes.util
 import errno
 import os
+import threading
 import time
 
 import numpy as np
 
 NS_PER_S = 1_000_000_000
 PR_SET_TIMERSLACK = 29  #: prctl option (linux/prctl.h)
+PR_SET_NAME = 15  #: prctl option: the calling thread's name as ps -L / top -H show it (15 bytes)
 CLOCK_MONOTONIC = 1  #: clockid (linux/time.h), the clock of time.monotonic_ns
 TIMER_ABSTIME = 1  #: clock_nanosleep flag: the deadline is absolute
 
@@ -60,9 +62,11 @@ class DeadlineSleeper:
 def tune_thread_for_latency(rt_priority: int = 0, log=None) -> None:
     """For the calling thread: timer slack 1 ns (the default 50 us makes every deadline wake late)
     and, if ``rt_priority`` > 0, SCHED_FIFO at that priority. A refusal (no CAP_SYS_NICE / rtprio
-    limit) is reported through ``log(level, text)`` and is not fatal."""
+    limit) is reported through ``log(level, text)`` and is not fatal. The OS thread takes the
+    Python thread's name (``plant_loop``, ``controller_loop``), so ``top -H`` tells them apart."""
     if _libc is not None:
         _libc.prctl(PR_SET_TIMERSLACK, 1, 0, 0, 0)
+        _libc.prctl(PR_SET_NAME, threading.current_thread().name.encode()[:15], 0, 0, 0)
     if rt_priority > 0:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
