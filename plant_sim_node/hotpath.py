@@ -41,6 +41,7 @@ class PlantHotPath:
         """Once per sample: sleep, publish sample k on t_k, wait for its command (one C call),
         then apply what came. False if rclpy shut down under the call."""
         io, ticks, out, P = self.io, self.ticks, self.io.out, self.period_ns
+        stall = 0  # how late the wake-up was, if it was a stall (then the lateness recorded)
         while True:
             dl = ticks.deadline_ns(k)
             s, ns = divmod(self._t0_wall + k * P, NS)
@@ -48,6 +49,7 @@ class PlantHotPath:
             skip = ticks.woke(out.woke_ns)
             if rc != STALLED:
                 break
+            stall = ticks.over_ns
             self._stalled(skip)
         if rc < 0:
             return False
@@ -55,8 +57,7 @@ class PlantHotPath:
         sec, nsec, cur, arr = out.sec, out.nsec, out.current, out.arrival_ns
         for i in range(out.n):  # the commands before the bookkeeping: "apply" is arrival -> applied
             self._apply(sec[i], nsec[i], cur[i], arr[i])
-        over = ticks.over_ns
-        self._record_lateness(k, over if over > ticks.stall_ns else out.pub0_ns - dl)
+        self._record_lateness(k, stall or out.pub0_ns - dl)
         self._keep_state(k, gap)
         self._after_command(k)
         return True

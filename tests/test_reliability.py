@@ -182,6 +182,10 @@ def test_host_freeze_of_both_nodes_is_not_a_lost_peer(nodes, probe):
     assert d["lost_peer_events"] == 0 and "SAFE" not in _active_names(probe)[n_active:], d
     assert not probe.contacts(), probe.contacts()
     assert d["own_stalls"] >= 1, d  # and it knew why the measurements paused
+    _, p = last_diag(probe, "/plant_sim", "stall_skips")
+    # the plant, frozen for >= 0.42 s, counts the freeze as a stall skip and as its tick lateness
+    # (the native path once recorded the re-slept wake-up after the skip instead)
+    assert p["stall_skips"] >= 1 and p["max_tick_lateness_us"] >= 0.8e6 * (t3 - t1 - 0.1), (p, t3 - t1)
 
 
 def test_late_command_event_holds_the_controllers_evidence(nodes, probe):
