@@ -16,6 +16,7 @@ class PlantStatus:
         out = {"published": self.published, "warmup_published": self.warmup_published,
                "warmup_skipped": self.warmup_skipped,
                "scheduled": n, "stall_skipped_samples": self.ticks.skipped_ns // self.period_ns,
+               "stall_skips": self.ticks.skips,
                "published_true_state": -(-self.published // self.v["true_state_every"]),
                "gap_m": self.sim.gap_m, "contact": self.sim.contact, "period_ns": self.period_ns,
                "timing": self.timing, "stamp0_ns": self._t0_wall - self.ticks.skipped_ns}

@@ -165,6 +165,7 @@ def run_one(kind: str, duration: float, rate: float, domain: int, hog: bool = Fa
         "expected_samples": int(p.get("scheduled", p["published"])),
         "answered": answered,
         "missed_deadlines": int(np.sum(late > period_ns / 2)),
+        "stall_skips": int(p.get("stall_skips", 0)),  # wake-ups > 5 ms late (among the missed deadlines)
         "missed_samples": int(p.get("scheduled", p["published"]) - p["published"]) + int(len(lat) - answered),
         "period_error_us": _pct(np.abs(late) / 1e3, (50, 99)),
         "latency_us": _pct(lat / 1e3),

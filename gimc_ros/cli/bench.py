@@ -67,7 +67,8 @@ def print_report(res: dict) -> None:
         rat = res["ratio_ours_over_floor"]
         print("ours / floor: " + ", ".join(f"{q} {v:.2f}" for q, v in rat.items()))
     rows = [("samples published / scheduled", lambda r: f"{r['samples']} / {r['expected_samples']}"),
-            ("missed deadlines (> Ts/2 late)", lambda r: str(r["missed_deadlines"])),
+            ("missed deadlines (> Ts/2 late; stalls)",
+             lambda r: f"{r['missed_deadlines']} ({r.get('stall_skips', 0)} stall skips)"),
             ("latency p50/p99/p99.9 us", lambda r: "/".join(fmt(r["latency_us"][k], ".0f") for k in ("p50", "p99", "p999"))),
             ("command within its sample", lambda r: f"{100 * r['same_sample_share']:.2f} %"),
             ("plant CPU % (steady) / peak RSS MB", lambda r: _cpu(r["plant"])),
