@@ -22,7 +22,6 @@ import sys
 import threading
 import time
 
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import JointState, Range
 from std_msgs.msg import Bool, Float64, String
@@ -35,7 +34,16 @@ from gimc_ros.ros.diagnostics import Ring
 from gimc_ros.ros.hotpath import HotReader, HotWriter
 from gimc_ros.ros.outbox import Outbox
 from gimc_ros.ros.params import ValidatedLifecycleNode
-from gimc_ros.ros.process import RunProbe, has_guard_conditions, init_rclpy, node_log, parse_node_args, raise_dds_threads, serve
+from gimc_ros.ros.process import (
+    RunProbe,
+    has_guard_conditions,
+    init_rclpy,
+    node_log,
+    parse_node_args,
+    raise_dds_threads,
+    serve,
+    start_failed,
+)
 from gimc_ros.ros.qos import DIAG_QOS, EVENTS_QOS, LOOP_READER_QOS, SENSOR_QOS, STATE_QOS
 from gimc_ros.ros.specs import controller_specs
 from gimc_ros.sim.realtime import tune_thread_for_latency
@@ -376,11 +384,9 @@ def main(argv=None) -> int:
     try:
         node = ControllerNode(probe=ours.stats_out is not None, trace_out=ours.trace_out,
                             executor=ours.executor)
+        if node.get_parameter("autostart").value:
+            node.trigger_configure()
+            node.trigger_activate()
     except Exception as e:  # noqa: BLE001 - bad parameter file etc.
-        print(f"controller_node: {e}", flush=True)
-        rclpy.shutdown()
-        return 2
-    if node.get_parameter("autostart").value:
-        node.trigger_configure()
-        node.trigger_activate()
+        return start_failed("controller_node", e, stop)
     return serve(node, ours, stop, 0, probes=node.probes, on_stop=node.stop)

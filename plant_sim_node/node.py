@@ -26,7 +26,6 @@ import sys
 import threading
 import time
 
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import JointState, Range
 from std_msgs.msg import String
@@ -39,7 +38,16 @@ from gimc_ros.ros.diagnostics import Ring
 from gimc_ros.ros.hotpath import HotReader, HotWriter
 from gimc_ros.ros.outbox import Outbox
 from gimc_ros.ros.params import ValidatedNode
-from gimc_ros.ros.process import RunProbe, has_guard_conditions, init_rclpy, node_log, parse_node_args, raise_dds_threads, serve
+from gimc_ros.ros.process import (
+    RunProbe,
+    has_guard_conditions,
+    init_rclpy,
+    node_log,
+    parse_node_args,
+    raise_dds_threads,
+    serve,
+    start_failed,
+)
 from gimc_ros.ros.qos import DIAG_QOS, EVENTS_QOS, LOOP_READER_QOS, SENSOR_QOS
 from gimc_ros.ros.specs import plant_specs
 from gimc_ros.sim.realtime import tune_thread_for_latency
@@ -273,8 +281,6 @@ def main(argv=None) -> int:
         node = PlantSimNode(duration_s=ours.duration, probe=ours.stats_out is not None, trace_out=ours.trace_out,
                             executor=ours.executor)
     except Exception as e:  # noqa: BLE001 - bad parameter file etc.
-        print(f"plant_sim_node: {e}", flush=True)
-        rclpy.shutdown()
-        return 2
+        return start_failed("plant_sim_node", e, stop)
     node.request_exit = stop.set
     return serve(node, ours, stop, 0, probes=node.probes, on_stop=node.stop)

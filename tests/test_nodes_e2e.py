@@ -412,9 +412,12 @@ def test_cli_param_get_set_and_refusal_exit_codes(nodes, ros_domain):
     assert r.returncode == 0 and r.stdout.count("range=") == 3, r.stdout + r.stderr
 
 
-def test_cli_up_stops_both_nodes_on_sigterm(ros_domain):
+@pytest.mark.parametrize("after_s", [0.5, 3.0])
+def test_cli_up_stops_both_nodes_on_sigterm(ros_domain, after_s):
     """``timeout``/``kill`` of ``gimc up`` stops its nodes, as Ctrl-C does (they run in their own
-    process groups, so nothing else would: before the fix a killed ``up`` left both nodes running)."""
+    process groups, so nothing else would: before the fix a killed ``up`` left both nodes running),
+    and cleanly (exit 0) also while they are still starting: a signal during a node's start-up
+    used to exit 2 (rclpy shut down under its constructor), seen in a CI run on a loaded machine."""
     import re
     import signal
     import subprocess
@@ -430,7 +433,7 @@ def test_cli_up_stops_both_nodes_on_sigterm(ros_domain):
         line = up.stdout.readline()
         pids = [int(x) for x in re.findall(r"pid (\d+)", line)]
         assert len(pids) == 2, line
-        time.sleep(3.0)
+        time.sleep(after_s)
         assert all(_alive(p) for p in pids), "a node ended by itself"
         up.send_signal(signal.SIGTERM)
         assert up.wait(30) == 0, up.stdout.read()

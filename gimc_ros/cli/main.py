@@ -32,8 +32,11 @@ def _interrupt(signum, frame):
 def main(argv=None) -> int:
     """SIGTERM and SIGHUP (``timeout``, ``kill``, a closed terminal) stop a command as Ctrl-C
     does: the nodes that ``up``, ``demo``, ``bench`` and ``soak`` started run in their own
-    process groups, and only the commands' Ctrl-C cleanup stops them."""
+    process groups, and only the commands' Ctrl-C cleanup stops them. An ignored SIGINT (a
+    script's ``&``) is restored, so the nodes do not inherit it."""
     args = build_parser().parse_args(argv)
     for s in (signal.SIGTERM, signal.SIGHUP):
         signal.signal(s, _interrupt)
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:  # started as `gimc ... &` from a script:
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C works, and the nodes inherit it
     return int(args.func(args) or 0)

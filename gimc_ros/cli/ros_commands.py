@@ -192,7 +192,9 @@ def _cmd_up(args) -> int:
     finally:
         sig.signal(sig.SIGINT, sig.SIG_IGN)
         codes = [stop_node(p) for p in procs]
-    bad = [c for c in codes if c not in (0, None, -2, 130)]
+    bad = [(name, c) for name, c in zip(("plant_sim_node", "controller_node"), codes) if c not in (0, None, -2, 130)]
+    for name, c in bad:
+        print(f"gimc up: {name} exited with {c}", file=sys.stderr)
     return 1 if bad else 0
 
 

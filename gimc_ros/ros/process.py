@@ -169,6 +169,23 @@ def init_rclpy(argv) -> StopEvent:
     return stop
 
 
+def start_failed(name: str, e: Exception, stop: threading.Event) -> int:
+    """A node's constructor raised: exit code 2 with the reason (a bad parameter file etc.), or 0
+    when a SIGINT/SIGTERM came during start-up (the watchdog shuts rclpy down under the
+    constructor: that is a clean stop, not an error)."""
+    if stop.is_set():
+        print(f"{name}: interrupted during start-up", flush=True)
+        code = 0
+    else:
+        print(f"{name}: {e}", flush=True)
+        code = 2
+    try:
+        rclpy.try_shutdown()
+    except Exception:  # noqa: BLE001 - teardown best effort
+        pass
+    return code
+
+
 def spin_until_shutdown(node: Node, executor, stop: threading.Event, on_stop=None) -> None:
     """Spin with ``spin_once`` (EventsExecutor.spin() in rclpy 7.1.6 never fires timers, measured)
     until ``stop`` (see :func:`guard_signals`) or rclpy shutdown; then tear down cleanly."""

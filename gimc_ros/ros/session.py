@@ -209,18 +209,18 @@ def start_node(module: str, env: dict, log_path: Path | None, args: list[str] = 
 
 
 def stop_node(p: subprocess.Popen, timeout: float = 5.0) -> int | None:
-    """SIGINT to the group, SIGKILL after ``timeout``; the exit code."""
-    if p.poll() is None:
+    """SIGINT to the group; SIGTERM after ``timeout`` / 2 (a SIGINT that came while the node was
+    still importing, with SIGINT ignored as in a script's ``cmd &``, is lost; SIGTERM is not);
+    SIGKILL after ``timeout``. The exit code."""
+    for sig, wait_s in ((signal.SIGINT, timeout / 2), (signal.SIGTERM, timeout / 2), (signal.SIGKILL, timeout)):
+        if p.poll() is not None:
+            break
         try:
-            os.killpg(p.pid, signal.SIGINT)
+            os.killpg(p.pid, sig)
         except ProcessLookupError:
             pass
         try:
-            p.wait(timeout)
+            p.wait(wait_s)
         except subprocess.TimeoutExpired:
-            try:
-                os.killpg(p.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            p.wait(timeout)
+            continue
     return p.returncode
