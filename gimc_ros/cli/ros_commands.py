@@ -190,9 +190,11 @@ def _cmd_up(args) -> int:
     except KeyboardInterrupt:
         pass
     finally:
-        sig.signal(sig.SIGINT, sig.SIG_IGN)
+        for s in (sig.SIGINT, sig.SIGTERM, sig.SIGHUP):  # a second signal must not cut the cleanup short
+            sig.signal(s, sig.SIG_IGN)
         codes = [stop_node(p) for p in procs]
-    bad = [(name, c) for name, c in zip(("plant_sim_node", "controller_node"), codes) if c not in (0, None, -2, 130)]
+    stopped = (0, None, -2, 130, -15, 143)  # clean, or ended by the SIGINT / SIGTERM of stop_node
+    bad = [(name, c) for name, c in zip(("plant_sim_node", "controller_node"), codes) if c not in stopped]
     for name, c in bad:
         print(f"gimc up: {name} exited with {c}", file=sys.stderr)
     return 1 if bad else 0
