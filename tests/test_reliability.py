@@ -26,7 +26,7 @@ def _wait(pred, timeout, what):
 
 def _wait_levitated(probe, nodes, window_s=0.5, timeout=20.0):
     """Precondition of the kill tests: the loop runs normally, i.e. the last ``window_s`` of the
-    ball's gap within 0.5 mm of X. Waited for, not asserted at a fixed time: a stall of this
+    ball's gap within 0.5 mm of X and no contact in it. Waited for, not asserted at a fixed time: a stall of this
     shared VM right after start can throw the ball off by ~0.5 mm (seen in CI), and what these
     tests measure starts only after the loop is running."""
     end = time.monotonic() + timeout
@@ -34,7 +34,9 @@ def _wait_levitated(probe, nodes, window_s=0.5, timeout=20.0):
         nodes.alive()
         t = probe.t_sim
         g = probe.gaps(t - window_s)
-        if t > 0.5 + window_s and len(g) > 40 and np.max(np.abs(g[:, 1] - X)) < 0.5e-3 and not probe.contacts():
+        recent = [e for e in probe.contacts() if e["t_s"] >= t - window_s]  # a touch before the window
+        # (a host stall right after the start, seen beside a CPU hog) does not make it wait forever
+        if t > 0.5 + window_s and len(g) > 40 and np.max(np.abs(g[:, 1] - X)) < 0.5e-3 and not recent:
             return
         assert time.monotonic() < end, f"ball not levitated for {window_s} s within {timeout} s"
         time.sleep(0.05)
