@@ -69,13 +69,17 @@ class PlantHotPath:
         if skip:
             self._stalled(skip)
         self._record_lateness(k, ticks.spin_to_deadline())
+        self._publish_python(k, gap)
+        self._await_command(k, ticks.deadline_ns(k + 1) - ticks.cutoff_ns)
+        self._after_command(k)
+        return True
+
+    def _publish_python(self, k: int, gap: float) -> None:
+        """Once per sample (Python path and lockstep): sample k's gap published from Python."""
         p0 = time.monotonic_ns()
         self.pub_gap.publish(self._gap_buf.pack(*divmod(self._t0_wall + k * self.period_ns, NS), gap))
         self._sent(k, p0, time.monotonic_ns())
         self._keep_state(k, gap)
-        self._await_command(k, ticks.deadline_ns(k + 1) - ticks.cutoff_ns)
-        self._after_command(k)
-        return True
 
     def _stalled(self, skip: int) -> None:
         """Rare: this process stalled; the schedule moved on by ``skip`` ns."""

@@ -216,10 +216,7 @@ class PlantSimNode(PlantHotPath, PlantStartup, PlantScenario, PlantStatus, Valid
 
     def _sample_lockstep(self, k: int, gap: float) -> bool:
         """Once per sample (lockstep): publish, wait for the command (or the timeout, counted)."""
-        p0 = time.monotonic_ns()
-        self.pub_gap.publish(self._gap_buf.pack(*divmod(self._t0_wall + k * self.period_ns, NS), gap))
-        self._sent(k, p0, time.monotonic_ns())
-        self._keep_state(k, gap)
+        self._publish_python(k, gap)
         timeout_ns = int(self.v["lockstep_timeout_s"] * 1e9)
         self._await_command(k, time.monotonic_ns() + timeout_ns)
         if k == 0 and self.v["wait_for_controller"]:
