@@ -54,7 +54,7 @@ class PlantHotPath:
         if rc < 0:
             return False
         self._sent(k, out.pub0_ns, out.pub1_ns)
-        sec, nsec, cur, arr = out.sec, out.nsec, out.current, out.arrival_ns
+        sec, nsec, cur, arr = io.cmds
         for i in range(out.n):  # the commands before the bookkeeping: "apply" is arrival -> applied
             self._apply(sec[i], nsec[i], cur[i], arr[i])
         self._record_lateness(k, stall or out.pub0_ns - dl)

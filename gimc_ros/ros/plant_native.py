@@ -64,6 +64,8 @@ class PlantIO:
             raise NativeUnavailable(f"pio_attach failed ({r})")
         self._cycle = self.lib.pio_cycle
         self._take = self.lib.pio_take
+        #: views of out's command arrays, bound once (a field access builds a new ctypes object)
+        self.cmds = (self.out.sec, self.out.nsec, self.out.current, self.out.arrival_ns)
 
     def cycle(self, wake_ns: int, deadline_ns: int, stall_ns: int, sec: int, nsec: int, gap_m: float,
               until_ns: int) -> int:
