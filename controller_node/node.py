@@ -225,23 +225,23 @@ class ControllerNode(ControllerLifecycle, ControllerScenario, ControllerStatus, 
             return self._run_native()
         wait, take, mono = self.sub_gap.wait_ns, self.sub_gap.take, time.monotonic_ns
         half_stale = self.stale_ns // 2
-        overslept = half_stale + self.stale_ns  # a wait this long: this process itself stalled
+        overslept = half_stale + self.stale_ns  # a quiet wait this long after the last wake-up:
+        t_woke = mono()  # this process itself stalled (frozen in the wait or in the sample before it)
         while not self._stop.is_set():
-            t_wait = mono()
             wait(half_stale)
+            t_prev, t_woke = t_woke, mono()
             b = take()
             if not self._commanding:  # unconfigured or inactive: measurements are dropped
                 while b is not None:
                     b = take()
                 continue
             if b is None:
-                now = mono()
-                if now - t_wait > overslept and self._last_rx_mono:
+                if t_woke - t_prev > overslept and self._last_rx_mono:
                     # the host froze us (a VM pause freezes the plant too): silence we slept
                     # through is not the peer's; it gets the full timeouts from now
-                    self._last_rx_mono = now
+                    self._last_rx_mono = t_woke
                     self.own_stalls += 1
-                self._watchdog(now)
+                self._watchdog(t_woke)
                 continue
             while b is not None and self._commanding:
                 self._on_gap(b)

@@ -185,7 +185,8 @@ class Probe:
                 early = [((ns - self.stamp0) * 1e-9, *rest) for ns, *rest in self._early if ns >= self.stamp0]
                 self.states[:0] = early
                 self._early = []
-            self.events.append(e)
+            e["t_rx"] = self.states[-1][0] if self.states else -math.inf  # on t_sim's clock (stamps):
+            self.events.append(e)  # an event's own t_s is the simulator's, which a stall skip holds back
 
     def _active(self, m):
         with self.lock:

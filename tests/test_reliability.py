@@ -28,18 +28,24 @@ def _wait_levitated(probe, nodes, window_s=0.5, timeout=20.0):
     """Precondition of the kill tests: the loop runs normally, i.e. the last ``window_s`` of the
     ball's gap within 0.5 mm of X and no contact in it. Waited for, not asserted at a fixed time: a stall of this
     shared VM right after start can throw the ball off by ~0.5 mm (seen in CI), and what these
-    tests measure starts only after the loop is running."""
+    tests measure starts only after the loop is running. Returns the simulation time of the check:
+    a test's later contact assertions count from it (``_contacts_since``), not from the start."""
     end = time.monotonic() + timeout
     while True:
         nodes.alive()
         t = probe.t_sim
         g = probe.gaps(t - window_s)
-        recent = [e for e in probe.contacts() if e["t_s"] >= t - window_s]  # a touch before the window
+        recent = _contacts_since(probe, t - window_s)  # a touch before the window
         # (a host stall right after the start, seen beside a CPU hog) does not make it wait forever
         if t > 0.5 + window_s and len(g) > 40 and np.max(np.abs(g[:, 1] - X)) < 0.5e-3 and not recent:
-            return
+            return t
         assert time.monotonic() < end, f"ball not levitated for {window_s} s within {timeout} s"
         time.sleep(0.05)
+
+
+def _contacts_since(probe, t_s):
+    """The plant's touch/drop events received at or after ``t_s`` on ``probe.t_sim``'s clock."""
+    return [e for e in probe.contacts() if e["t_rx"] >= t_s]
 
 
 def _forget(nodes, proc):
@@ -112,10 +118,10 @@ def test_lost_controller_plant_reports_drop_reset_and_new_controller_catches(nod
     nodes.start("plant", *REALTIME)
     ctl = nodes.start("controller")
     probe.wait_sim(1.5, timeout=60, procs=nodes)
-    _wait_levitated(probe, nodes)
+    t_up = _wait_levitated(probe, nodes)
     os.killpg(ctl.pid, signal.SIGKILL)
     t_kill = time.monotonic()
-    _wait(lambda: probe.contacts(), 5.0, "a touch/drop event from the plant")
+    _wait(lambda: _contacts_since(probe, t_up), 5.0, "a touch/drop event from the plant")
     fall_s = time.monotonic() - t_kill
     ctl.wait(5)
     _forget(nodes, ctl)
@@ -134,7 +140,7 @@ def test_lost_controller_plant_reports_drop_reset_and_new_controller_catches(nod
         t = probe.t_sim
         g = probe.gaps(t - 1.0)
         return (t > t_reset + 1.5 and len(g) > 50 and np.max(np.abs(g[:, 1] - X)) < 0.5e-3
-                and not [e for e in probe.contacts() if e["t_s"] >= t - 1.0])
+                and not _contacts_since(probe, t - 1.0))
 
     _wait(held_for_a_second, 20.0, "the ball levitated for a second after the reset")
     g = probe.gaps(probe.t_sim - 1.0)
@@ -152,7 +158,7 @@ def test_host_freeze_of_both_nodes_is_not_a_lost_peer(nodes, probe):
     plant = nodes.start("plant", *REALTIME)
     ctl = nodes.start("controller")
     probe.wait_sim(1.5, timeout=60, procs=nodes)
-    _wait_levitated(probe, nodes)
+    t_up = _wait_levitated(probe, nodes)  # a touch before it (a host stall at start) is not the freeze's
     n_active = len(_active_names(probe))
     # the freeze itself at a priority above the nodes' loops (SCHED_FIFO 50): on a loaded machine a
     # test process preempted between the signals would make the plant really silent for > 250 ms
@@ -161,6 +167,7 @@ def test_host_freeze_of_both_nodes_is_not_a_lost_peer(nodes, probe):
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(60))
     except OSError:
         old = None
+    t_freeze = probe.t_sim
     try:
         t0 = time.monotonic()
         os.killpg(plant.pid, signal.SIGSTOP)
@@ -182,7 +189,10 @@ def test_host_freeze_of_both_nodes_is_not_a_lost_peer(nodes, probe):
     time.sleep(1.2)  # a /diagnostics period: the status after the freeze
     _, d = last_diag(probe, "/controller", "own_stalls")
     assert d["lost_peer_events"] == 0 and "SAFE" not in _active_names(probe)[n_active:], d
-    assert not probe.contacts(), probe.contacts()
+    g = probe.gaps(t_freeze)
+    print(f"freeze of both at t={t_freeze:.3f} s: max |gap - X| after it {np.max(np.abs(g[:, 1] - X)) * 1e3:.3f} mm, "
+          f"contacts {probe.contacts()}, switches {_active_names(probe)[n_active:]}")
+    assert not _contacts_since(probe, t_up), (t_up, t_freeze, probe.contacts())
     assert d["own_stalls"] >= 1, d  # and it knew why the measurements paused
     _, p = last_diag(probe, "/plant_sim", "stall_skips")
     # the plant, frozen for >= 0.42 s, counts the freeze as a stall skip and as its tick lateness
@@ -365,4 +375,4 @@ def test_overload_on_both_cores_nothing_crashes_misses_counted_loop_recovers(nod
     t_end = probe.t_sim
     g = probe.gaps(t_end - 1.0)
     assert len(g) > 50 and np.max(np.abs(g[:, 1] - X)) < 0.5e-3, (len(g), np.max(np.abs(g[:, 1] - X)))
-    assert not [e for e in probe.contacts() if e["t_s"] >= t_end - 1.0], probe.contacts()
+    assert not _contacts_since(probe, t_end - 1.0), probe.contacts()

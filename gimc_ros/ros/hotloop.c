@@ -450,8 +450,10 @@ static void on_gap(gh_t *h, const uint8_t *b, size_t len) {
 int gh_run(gh_t *h) {
   if (!h->rcl_ready) return -1;
   int64_t half_stale = h->stale_ns / 2, overslept = half_stale + h->stale_ns;
+  /* the loop's last wake-up: a quiet wait more than `overslept` after it means this process did not
+     run (frozen in the wait, or in the sample before it): silence it slept through is not the peer's */
+  int64_t t_woke = mono_ns();
   while (!h->stop) {
-    int64_t t_wait = mono_ns();
     rcl_wait_set_clear(&h->ws);
     rcl_wait_set_add_subscription(&h->ws, h->sub, NULL);
     rcl_wait_set_add_guard_condition(&h->ws, &h->gc, NULL);
@@ -462,6 +464,8 @@ int gh_run(gh_t *h) {
       struct timespec d = {0, 1000000};
       nanosleep(&d, NULL);  /* never a hot spin on a failing wait */
     }
+    int64_t t_prev = t_woke;
+    t_woke = mono_ns();
     apply_ops(h);
     if (h->stop) break;
     int got = 0;
@@ -472,9 +476,8 @@ int gh_run(gh_t *h) {
       if (h->commanding && h->configured) on_gap(h, h->rx.buffer, h->rx.buffer_length);
     }
     if (!got && h->commanding && h->configured) {
-      int64_t now = mono_ns();
-      if (now - t_wait > overslept && h->last_rx_mono) { h->last_rx_mono = now; h->own_stalls++; }
-      watchdog(h, now);
+      if (t_woke - t_prev > overslept && h->last_rx_mono) { h->last_rx_mono = t_woke; h->own_stalls++; }
+      watchdog(h, t_woke);
     }
   }
   return 0;
