@@ -3,8 +3,10 @@
 For pip installs, where ``ros2 bag record`` is not available; the bag it writes is an ordinary
 rosbag2 bag (``metadata.yaml`` + ``.mcap``) that ``ros2 bag info`` and ``ros2 bag play`` read.
 Topics and types: :data:`gimc_ros.ros.topics.TOPICS` (relative names, so a namespace
-remap records that rig). Messages are taken serialised (``raw=True``) and written with their
-receive time; nothing is deserialised.
+remap records that rig). Messages are taken serialised and written with their receive time;
+nothing is deserialised. The takes run in C (``recio.c``, thread ``recorder_take``, at
+``--rt-priority``) into a buffer the executor drains into the bag every 50 ms; if the C side
+cannot be built, rclpy's raw subscriptions take them in the executor (a WARN says so).
 
 QoS: the 1 kHz streams are published best effort (a retransmission would come too late for the
 loop), so the recorder reads them best effort too -- a reliable reader would not match -- but
@@ -43,23 +45,56 @@ def _qos(kind: str, depth: int) -> QoSProfile:
 
 
 class RecorderNode(Node):
-    def __init__(self, out: str, topics: list[str], depth: int = 2000, **kw):
+    def __init__(self, out: str, topics: list[str], depth: int = 2000, rt_priority: int = 0, native: bool = True, **kw):
         super().__init__("recorder", **kw)
         self.writer = BagWriter(out)
         self.counts: dict[str, int] = {}
-        self._subs = {}
+        self._subs, self._conns = {}, []
+        specs = []
         for name in topics:
             msgtype, kind = TOPICS[name].msgtype, TOPICS[name].qos
             full = self.resolve_topic_name(name)  # namespace and remaps applied
-            conn = self.writer.add(full, msgtype)
+            self._conns.append((self.writer.add(full, msgtype), full))
             self.counts[full] = 0
-            self._subs[full] = self.create_subscription(msg_class(msgtype), name, self._make_cb(conn, full),
-                                                        _qos(kind, depth), raw=True)
-        self.get_logger().info(f"recording {', '.join(self.counts)} to {out}")
+            specs.append((name, full, msg_class(msgtype), _qos(kind, depth)))
+        self.io = self._native_io(specs, rt_priority) if native else None
+        if self.io is None:
+            for (conn, full), (name, _, cls, qos) in zip(self._conns, specs):
+                self._subs[full] = self.create_subscription(cls, name, self._make_cb(conn, full), qos, raw=True)
+        else:
+            self.create_timer(0.05, self._drain)
+        self.receive = "native" if self.io is not None else "python"
+        self.get_logger().info(f"recording {', '.join(self.counts)} to {out} (receive: {self.receive})")
         # log each topic once its first publisher is matched (endpoint matching, not the graph):
         # start the nodes whose sample 0 must be in the bag after that
         self._unmatched = set(self._subs)
         self._match_timer = self.create_timer(0.05, self._check_matched)
+
+    def _native_io(self, specs, rt_priority: int):
+        """The C take loop over HotReaders (outside the executor), or None and a WARN why not."""
+        from .hotpath import HotReader
+
+        readers = []
+        try:
+            from .recorder_native import RecIO
+
+            readers = [HotReader(self, cls, name, qos) for name, _, cls, qos in specs]
+            io = RecIO(self.context.handle, readers, rt_priority, node_log(self))
+        except Exception as e:  # noqa: BLE001 - NativeUnavailable or an rcl error: say why, take in Python
+            for r in readers:
+                r.destroy()
+            self.get_logger().warning(f"native receive unavailable, rclpy's subscriptions take instead: {e}")
+            return None
+        self._subs = {full: r for (_, full, _, _), r in zip(specs, readers)}
+        return io
+
+    def _write(self, i: int, t_ns: int, data: bytes) -> None:
+        conn, full = self._conns[i]
+        self.writer.write(conn, t_ns, data)
+        self.counts[full] += 1
+
+    def _drain(self) -> None:
+        self.io.drain(self._write)
 
     def _check_matched(self) -> None:
         for t in sorted(self._unmatched):
@@ -80,9 +115,20 @@ class RecorderNode(Node):
         return cb
 
     def close(self) -> dict:
+        """Stop taking, write what was taken, close the bag; the per-topic counts (and, with the
+        native receive, the messages its full buffer dropped)."""
+        dropped = {}
+        if self.io is not None:
+            self.io.stop(self._write)
+            dropped = {full: d for (_, full), d in zip(self._conns, self.io.counts()[1]) if d}
+            self.io.close()
+            for r in self._subs.values():
+                r.destroy()
         self.writer.close()
         self.get_logger().info("bag closed: " + ", ".join(f"{t} {n}" for t, n in self.counts.items()))
-        return dict(self.counts)
+        if dropped:
+            self.get_logger().warning(f"receive buffer full, messages dropped: {dropped}")
+        return {"recorded": dict(self.counts), "dropped": dropped, "receive": self.receive}
 
 
 def main(argv=None) -> int:
@@ -96,6 +142,8 @@ def main(argv=None) -> int:
     ap.add_argument("--depth", type=int, default=2000, help="history kept per 1 kHz topic (default 2000)")
     ap.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     ap.add_argument("--executor", choices=EXECUTORS, default=os.environ.get("GIMC_EXECUTOR", "events"))
+    ap.add_argument("--receive", choices=("native", "python"), default="native",
+                    help="take the messages in C (default; python if it cannot be built) or in rclpy's executor")
     ap.add_argument("--stats-out", default=None, metavar="PATH", help="per-topic counts as JSON at exit")
     ap.add_argument("--rt-priority", type=int, default=RT_PRIORITY,
                     help=f"SCHED_FIFO priority of the receive threads (default {RT_PRIORITY}, below the nodes' 50; "
@@ -115,7 +163,7 @@ def main(argv=None) -> int:
         return 2
     stop = init_rclpy(argv)
     try:
-        node = RecorderNode(ours.out, topics, ours.depth)
+        node = RecorderNode(ours.out, topics, ours.depth, ours.rt_priority, ours.receive == "native")
     except Exception as e:  # noqa: BLE001 - an existing --out, an unwritable path, rosbags' WriterError
         print(f"recorder_node: {e}", file=sys.stderr)
         rclpy.shutdown()
@@ -129,7 +177,7 @@ def main(argv=None) -> int:
     spin_until_shutdown(node, make_executor(ours.executor), stop,
                         on_stop=lambda: result.update(node.close()))
     if ours.stats_out:
-        write_stats(ours.stats_out, {"recorded": result, "bag": ours.out})
+        write_stats(ours.stats_out, {**result, "bag": ours.out})
     return 0
 
 

@@ -1,7 +1,7 @@
 """rosbag2 recording of the service's topics, and its read-back check (no ROS import).
 
 The recorder node (:mod:`gimc_ros.ros.recorder`, ``recorder_node``, ``gimc record``) takes every message of
-the nodes' own topics as serialised CDR (rclpy ``raw=True``: nothing is deserialised on the way)
+the nodes' own topics as serialised CDR (in C, ``recio.c``: nothing is deserialised on the way)
 and writes it, stamped with its receive time, to a rosbag2 bag (version 9, MCAP storage, with
 ``metadata.yaml``) through the ``rosbags`` package. ``ros2 bag info`` / ``ros2 bag play`` read
 it; so does :func:`read_bag` here.
