@@ -34,8 +34,8 @@
     hot_path: native
     # a finite float in [0.002, 0.5] s: no measurement for this long = measurements stale: noticed (counted, logged, ERROR on /diagnostics at once); the plant keeps the last command; must be below lost_peer_timeout_s
     stale_after_s: 0.01
-    # a finite float in [0.002, 1] s: no measurement for this long = lost peer: coil off (the safe state), ERROR on /diagnostics, states re-initialised when measurements return
-    lost_peer_timeout_s: 0.25
+    # a finite float in [0.002, 1] s: no measurement for this long = lost peer: coil off (the safe state), ERROR on /diagnostics, states re-initialised when measurements return; above the host's pauses of one process (333 ms seen)
+    lost_peer_timeout_s: 0.5
     # a bool: configure and activate at start-up (a managed node: with false it waits for `ros2 lifecycle set /controller configure` and `activate`)
     autostart: true
     # a finite float in [0.1, 60] s: period of /diagnostics

@@ -180,7 +180,7 @@ CTL_BAD = [
     ("ramp_s", float("inf"), ["inf", "[0, 10]"]),
     ("ramp_s", True, ["True", "[0, 10]"]),
     ("switch_init", "maybe", ["'maybe'", "'running', 'q_reset', 'k_reset'"]),
-    ("lost_peer_timeout_s", 0.5, ["read-only"]),
+    ("lost_peer_timeout_s", 0.3, ["read-only"]),
 ]
 
 

@@ -79,13 +79,15 @@ def test_lost_plant_safe_state_then_reinitialised_on_return(nodes, probe):
     _wait(lambda: "SAFE" in _active_names(probe)[n_kill:], 5.0, "the controller's SAFE state")
     detect_s = time.monotonic() - t_kill
     # the order is the invariant: noticed (stale) no later than the safe state, and both within
-    # a bound. Alone this run notices in 20-35 ms and is SAFE at 250-260 ms; inside a full CI run
-    # both came at ~1.07 s twice (a command published into the killed plant's shared-memory port
-    # is suspected to block the loop for Fast DDS's 1 s port health check: an open finding, see
-    # docs/reliability.md), so the figures are reported, not asserted
+    # a bound: not before lost_peer_timeout_s (0.5 s). Alone this run noticed in 20-35 ms and was
+    # SAFE at 250-260 ms with the old 0.25 s timeout; inside a full CI run both came at ~1.07 s
+    # twice (a command published into the killed plant's shared-memory port is suspected to block
+    # the loop for Fast DDS's 1 s port health check: an open finding, see docs/reliability.md; the
+    # watchdog now reads a loop held that long as its own stall and gives the timeout again), so
+    # the figures are reported, not asserted
     with probe.lock:
         seen = [(round(st - t_kill_wall, 3), v.get("stale"), v.get("lost_peer")) for st, v in probe.diag.get("/controller", [])[n_diag:]]
-    assert 0.0 < notice_s <= detect_s + 0.05 and 0.24 <= detect_s < 2.0, (notice_s, detect_s, seen)
+    assert 0.0 < notice_s <= detect_s + 0.05 and 0.49 <= detect_s < 2.5, (notice_s, detect_s, seen)
     _wait(lambda: last_diag(probe, "/controller", "lost_peer")[1]["lost_peer"] in (True, "True"), 5.0,
           "lost_peer on /diagnostics")
     plant.wait(5)
@@ -198,6 +200,33 @@ def test_host_freeze_of_both_nodes_is_not_a_lost_peer(nodes, probe):
     # the plant, frozen for >= 0.42 s, counts the freeze as a stall skip and as its tick lateness
     # (the native path once recorded the re-slept wake-up after the skip instead)
     assert p["stall_skips"] >= 1 and p["max_tick_lateness_us"] >= 0.8e6 * (t3 - t1 - 0.1), (p, t3 - t1)
+
+
+def test_plant_paused_for_a_third_of_a_second_is_ridden_through(nodes, probe):
+    """This VM paused one process at a time, a few times an hour for 333 ms (soaks, 2026-12-17).
+    A plant paused that long, below ``lost_peer_timeout_s`` (default 0.5 s), is stale to the
+    controller (it holds its command; the paused plant's ball is paused too), never a lost peer:
+    no coil-off, no contact, and the loop goes on. Fails with a timeout below the pause: with
+    the old default 0.25 s, a lost peer and SAFE in 3 runs of 3 (2026-12-17)."""
+    plant = nodes.start("plant", *REALTIME)
+    ctl = nodes.start("controller")
+    probe.wait_sim(1.5, timeout=60, procs=nodes)
+    t_up = _wait_levitated(probe, nodes)
+    n_active = len(_active_names(probe))
+    os.killpg(plant.pid, signal.SIGSTOP)
+    time.sleep(0.333)
+    os.killpg(plant.pid, signal.SIGCONT)
+    t_back = probe.t_sim
+    _wait(lambda: probe.t_sim > t_back + 1.0, 20.0, "1 s of simulation after the pause")
+    nodes.alive()
+    time.sleep(1.2)  # a /diagnostics period
+    _, d = last_diag(probe, "/controller", "lost_peer_events")
+    print(f"plant paused 333 ms: lost peers {d['lost_peer_events']}, stale "
+          f"{d['stale_events']}, contacts {_contacts_since(probe, t_up)}, states {_active_names(probe)[n_active:]}")
+    assert d["stale_events"] >= 1, d  # it noticed the silence
+    assert d["lost_peer_events"] == 0 and "SAFE" not in _active_names(probe)[n_active:], d
+    assert not _contacts_since(probe, t_up), probe.contacts()
+    assert ctl.poll() is None
 
 
 def test_late_command_event_holds_the_controllers_evidence(nodes, probe):

@@ -107,9 +107,10 @@ def controller_specs(threshold: float) -> list[ParamSpec]:
                   "noticed (counted, logged, ERROR on /diagnostics at once); the plant keeps the last "
                   "command; must be below lost_peer_timeout_s", lo=0.002, hi=0.5, unit="s",
                   read_only=True),
-        ParamSpec("lost_peer_timeout_s", 0.25, "no measurement for this long = lost peer: coil off "
+        ParamSpec("lost_peer_timeout_s", 0.5, "no measurement for this long = lost peer: coil off "
                   "(the safe state), ERROR on /diagnostics, states re-initialised when measurements "
-                  "return", lo=0.002, hi=1.0, unit="s", read_only=True),
+                  "return; above the host's pauses of one process (333 ms seen)", lo=0.002, hi=1.0, unit="s",
+                  read_only=True),
         ParamSpec("autostart", True, "configure and activate at start-up (a managed node: with false it "
                   "waits for `ros2 lifecycle set /controller configure` and `activate`)", "bool", read_only=True),
         ParamSpec("diagnostics_period_s", 1.0, "period of /diagnostics", lo=0.1, hi=60.0, unit="s",
