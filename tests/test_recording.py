@@ -8,6 +8,7 @@ import math
 import os
 import signal
 import time
+from collections import Counter
 
 import numpy as np
 import yaml
@@ -79,23 +80,28 @@ def test_record_30s_run_every_published_sample_in_the_bag(nodes, ros_domain, tmp
     assert bag.counts == bag.metadata_counts == rec_st["recorded"]
     res = completeness(bag, plant_st, ctl_st)
     print("recording: " + ", ".join(f"{t} {v['recorded']}/{v['published']}" for t, v in res["topics"].items()))
-    # a sample is missing only where the recorder itself could not receive: while its reception
-    # was silent on every topic (a stall of its vCPU, 336 ms once, idle: Fast DDS's shared-memory
-    # port queue then overflows); never a sample published while it was receiving the others
+    # every hole in the recorded gap stamps is either a plant stall skip (its `stall` event, in
+    # the bag, says how many slots it skipped) or lies in a silence of the recorder's own
+    # reception of every 1 kHz topic (a stall of its vCPU, 336 ms once, idle: Fast DDS's
+    # shared-memory port queue then overflows): never a sample lost while it was receiving
     hz = [bag.topic(t) for t in ("gap", "coil_current", "residual", "residual_f", "switch_state")]
     rx = np.sort(np.concatenate([bag.log_ns[t] for t in hz]))
-    quiet = [(a, b) for a, b in zip(rx[:-1], rx[1:]) if b - a > 2_000_000]  # > 2 samples of nothing
+    quiet = [(a, b) for a, b in zip(rx[:-1], rx[1:]) if b - a > 20_000_000]
     gs = bag.stamps_ns("gap")
-    holes = [(a, b) for a, b in zip(gs[:-1], gs[1:]) if b - a > 1_000_000]  # missing, or stall-skipped
-
-    def explained(a, b):  # a silence near the hole: as long as it (a plant stall skip), or > 20 ms
-        need = max(2_000_000, min(20_000_000, b - a - 1_500_000))
-        return any(qb - qa >= need and qa < b + 50_000_000 and qb > a - 50_000_000 for qa, qb in quiet)
-
-    unexplained = [(int(a), int(b)) for a, b in holes if not explained(a, b)]
-    print(f"recording: holes in the gap stamps (ms) {[round((b - a) * 1e-6) for a, b in holes]}, "
-          f"recorder silences > 2 ms {[round((b - a) * 1e-6) for a, b in quiet]}")
-    assert not unexplained, (unexplained, quiet)
+    holes = [(int(a), int(b)) for a, b in zip(gs[:-1], gs[1:]) if b - a > 1_000_000]
+    events = [json.loads(m.data) for m in bag.messages[bag.topic("events")]]
+    skips = Counter(round(e["skipped_s"] * 1e3) + 1 for e in events if e.get("kind") == "stall")
+    unexplained = []
+    for a, b in holes:
+        ms = round((b - a) * 1e-6)
+        if skips[ms] > 0:
+            skips[ms] -= 1
+        elif not any(qa < b + 50_000_000 and qb > a - 50_000_000 for qa, qb in quiet):
+            unexplained.append((a, b))
+    print(f"recording: holes in the gap stamps (ms) {[round((b - a) * 1e-6) for a, b in holes]}, plant stall "
+          f"skips {sum(e.get('kind') == 'stall' for e in events)}, recorder silences > 20 ms "
+          f"{[round((b - a) * 1e-6) for a, b in quiet]}")
+    assert not unexplained, (unexplained, quiet, skips)
     for topic, v in res["topics"].items():
         assert v["missing"] <= 0.02 * v["published"], f"{topic}: {v['missing']} published samples not in the bag ({res})"
     assert res["gap_stamps_increasing"]
@@ -117,7 +123,6 @@ def test_record_30s_run_every_published_sample_in_the_bag(nodes, ros_domain, tmp
     sw = bag.values("switch_state").astype(bool)
     assert sw[-1000:].all(), "switch not on after the delay fault"
     print(f"recording: first switch at answer {int(np.argmax(sw))} of {len(sw)}")
-    events = [json.loads(m.data) for m in bag.messages[bag.topic("events")]]
     assert any(e.get("kind") == "param" and e.get("name") == "delay_s" for e in events)
     assert [m.data for m in bag.messages[bag.topic("active_controller")]][-2:] in (["K", "SAFE"], ["K"])
     assert bag.counts[bag.topic("/diagnostics")] >= 2 * RUN_S * 0.8  # two nodes at 1 Hz
