@@ -135,6 +135,11 @@ def _declare(lib) -> None:
         "gh_hold_evidence": ([vp, i64], None), "gh_apply_ops": ([vp], None), "gh_reset": ([vp], None),
         "gh_run": ([vp], i),
     }
+    declare(lib, sig)
+
+
+def declare(lib, sig: dict) -> None:
+    """Set each function's ctypes signature: ``{name: ([argtypes], restype)}``."""
     for name, (args, res) in sig.items():
         fn = getattr(lib, name)
         fn.argtypes, fn.restype = args, res

@@ -10,7 +10,7 @@ from __future__ import annotations
 import ctypes
 from pathlib import Path
 
-from .native import NativeUnavailable, build_and_load
+from .native import NativeUnavailable, build_and_load, declare
 
 SOURCE = Path(__file__).with_name("plantio.c")
 MAX_CMDS = 32  #: plantio.c MAX_CMDS
@@ -40,9 +40,7 @@ def load() -> ctypes.CDLL:
                               ctypes.c_int),
                "pio_cycle": ([vp, i64, i64, i64, ctypes.c_int32, ctypes.c_uint32, ctypes.c_float, i64], ctypes.c_int),
                "pio_take": ([vp], ctypes.c_int), "pio_effort0": ([ctypes.c_char_p, i64], ctypes.c_double)}
-        for name, (args, res) in sig.items():
-            fn = getattr(lib, name)
-            fn.argtypes, fn.restype = args, res
+        declare(lib, sig)
         _LIB = lib
     return _LIB
 

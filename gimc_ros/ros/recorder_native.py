@@ -12,7 +12,7 @@ import threading
 from pathlib import Path
 
 from ..sim.realtime import tune_thread_for_latency
-from .native import NativeUnavailable, build_and_load
+from .native import NativeUnavailable, build_and_load, declare
 
 SOURCE = Path(__file__).with_name("recio.c")
 CAPACITY = 32 << 20  #: bytes per buffer (two are kept): ~60 s of the service's ~0.5 MB/s
@@ -32,9 +32,7 @@ def load() -> ctypes.CDLL:
                "rio_run": ([vp], ctypes.c_int), "rio_stop": ([vp], None),
                "rio_swap": ([vp, ctypes.POINTER(ctypes.POINTER(ctypes.c_uint8))], i64),
                "rio_counts": ([vp, p64, p64], None)}
-        for name, (args, res) in sig.items():
-            fn = getattr(lib, name)
-            fn.argtypes, fn.restype = args, res
+        declare(lib, sig)
         _LIB = lib
     return _LIB
 
