@@ -221,11 +221,27 @@ class Probe:
         return a
 
 
+def assert_domain_silent(session, domain: int, look_s: float = 0.3, linger_s: float = 25.0) -> None:
+    """Before a test starts its nodes: no other node in its fresh domain. A stray process (seen: a
+    manual plant left on domain 176 spoiled four CI runs with cross-talk) fails here, named, not
+    later as a mystery. A node seen is given ``linger_s`` to vanish: a participant killed by an
+    earlier run on the same domain stays in the graph until its lease runs out."""
+    own, t0 = session.node.get_name(), time.monotonic()
+    while True:
+        others = sorted(f"{ns.rstrip('/')}/{n}" for n, ns in session.node.get_node_names_and_namespaces() if n != own)
+        t = time.monotonic() - t0
+        if not others and t >= look_s:
+            return
+        assert not others or t < linger_s, f"ROS_DOMAIN_ID {domain} is not silent: {others} (a stray process?)"
+        time.sleep(0.05)
+
+
 @pytest.fixture
 def probe(ros_domain):
     from gimc_ros.ros.session import RosSession
 
     s = RosSession("pytest_probe", domain=ros_domain)
+    assert_domain_silent(s, ros_domain)
     p = Probe(s)
     yield p
     s.close()
