@@ -225,8 +225,8 @@ class ControllerNode(ControllerLifecycle, ControllerScenario, ControllerStatus, 
             return self._run_native()
         wait, take, mono = self.sub_gap.wait_ns, self.sub_gap.take, time.monotonic_ns
         half_stale = self.stale_ns // 2
-        overslept = half_stale + self.stale_ns  # a quiet wait this long after the last wake-up:
-        t_woke = mono()  # this process itself stalled (frozen in the wait or in the sample before it)
+        overslept = half_stale + self.stale_ns  # a wake-up this long after the previous one: this
+        t_woke = mono()  # process itself stalled (frozen in the wait or in the sample before it)
         while not self._stop.is_set():
             wait(half_stale)
             t_prev, t_woke = t_woke, mono()
@@ -235,12 +235,13 @@ class ControllerNode(ControllerLifecycle, ControllerScenario, ControllerStatus, 
                 while b is not None:
                     b = take()
                 continue
+            if t_woke - t_prev > overslept and self._last_rx_mono:
+                # the host froze us (a VM pause freezes the plant too): silence we slept through is
+                # not the peer's; it gets the full timeouts from now (counted also when a sample
+                # sent just before the freeze was waiting)
+                self._last_rx_mono = t_woke
+                self.own_stalls += 1
             if b is None:
-                if t_woke - t_prev > overslept and self._last_rx_mono:
-                    # the host froze us (a VM pause freezes the plant too): silence we slept
-                    # through is not the peer's; it gets the full timeouts from now
-                    self._last_rx_mono = t_woke
-                    self.own_stalls += 1
                 self._watchdog(t_woke)
                 continue
             while b is not None and self._commanding:

@@ -8,7 +8,6 @@ import math
 import os
 import signal
 import time
-from collections import Counter
 
 import numpy as np
 import yaml
@@ -90,18 +89,20 @@ def test_record_30s_run_every_published_sample_in_the_bag(nodes, ros_domain, tmp
     gs = bag.stamps_ns("gap")
     holes = [(int(a), int(b)) for a, b in zip(gs[:-1], gs[1:]) if b - a > 1_000_000]
     events = [json.loads(m.data) for m in bag.messages[bag.topic("events")]]
-    skips = Counter(round(e["skipped_s"] * 1e3) + 1 for e in events if e.get("kind") == "stall")
-    unexplained = []
-    for a, b in holes:
+    skips = [round(e["skipped_s"] * 1e3) for e in events if e.get("kind") == "stall"]  # in order, ms
+    unexplained, j = [], 0
+    for a, b in holes:  # in order too: a hole is the next 1-3 stall skips (back to back: one hole)
         ms = round((b - a) * 1e-6)
-        if skips[ms] > 0:
-            skips[ms] -= 1
+        hit = next(((i, n) for i in range(j, len(skips)) for n in (1, 2, 3)
+                    if i + n <= len(skips) and sum(skips[i:i + n]) + 1 == ms), None)
+        if hit:
+            j = hit[0] + hit[1]
         elif not any(qa < b + 50_000_000 and qb > a - 50_000_000 for qa, qb in quiet):
             unexplained.append((a, b))
     print(f"recording: holes in the gap stamps (ms) {[round((b - a) * 1e-6) for a, b in holes]}, plant stall "
           f"skips {sum(e.get('kind') == 'stall' for e in events)}, recorder silences > 20 ms "
           f"{[round((b - a) * 1e-6) for a, b in quiet]}")
-    assert not unexplained, (unexplained, quiet, skips)
+    assert not unexplained, (unexplained, quiet, skips, [round((b - a) * 1e-6) for a, b in holes])
     for topic, v in res["topics"].items():
         assert v["missing"] <= 0.02 * v["published"], f"{topic}: {v['missing']} published samples not in the bag ({res})"
     assert res["gap_stamps_increasing"]

@@ -450,7 +450,7 @@ static void on_gap(gh_t *h, const uint8_t *b, size_t len) {
 int gh_run(gh_t *h) {
   if (!h->rcl_ready) return -1;
   int64_t half_stale = h->stale_ns / 2, overslept = half_stale + h->stale_ns;
-  /* the loop's last wake-up: a quiet wait more than `overslept` after it means this process did not
+  /* the loop's last wake-up: a wake-up more than `overslept` after it means this process did not
      run (frozen in the wait, or in the sample before it): silence it slept through is not the peer's */
   int64_t t_woke = mono_ns();
   while (!h->stop) {
@@ -466,6 +466,7 @@ int gh_run(gh_t *h) {
     }
     int64_t t_prev = t_woke;
     t_woke = mono_ns();
+    int stalled = t_woke - t_prev > overslept;
     apply_ops(h);
     if (h->stop) break;
     int got = 0;
@@ -475,9 +476,10 @@ int gh_run(gh_t *h) {
       got = 1;
       if (h->commanding && h->configured) on_gap(h, h->rx.buffer, h->rx.buffer_length);
     }
-    if (!got && h->commanding && h->configured) {
-      if (t_woke - t_prev > overslept && h->last_rx_mono) { h->last_rx_mono = t_woke; h->own_stalls++; }
-      watchdog(h, t_woke);
+    if (h->commanding && h->configured) {
+      /* also when a sample was waiting (sent just before the freeze): the loop still did not run */
+      if (stalled && h->last_rx_mono) { if (!got) h->last_rx_mono = t_woke; h->own_stalls++; }
+      if (!got) watchdog(h, t_woke);
     }
   }
   return 0;
