@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import multiprocessing
 import os
 import sys
 import time
@@ -137,7 +138,11 @@ def _chunks(cells: list, workers: int, chunksize: int | None) -> list[list]:
 
 def _map_pool(fn, cells: list, backend: Backend, bar: Progress) -> list:
     chunks = _chunks(cells, backend.n_workers, backend.chunksize)
-    ex = ProcessPoolExecutor(max_workers=min(backend.n_workers, len(chunks)))
+    # forkserver, not fork: a fork of a process with threads (rclpy's, Fast DDS's) can inherit a
+    # held lock and hang for ever (seen once: a CI run's pytest never exited)
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(["numpy", "scipy.signal", "control"])  # imported once, in the server
+    ex = ProcessPoolExecutor(max_workers=min(backend.n_workers, len(chunks)), mp_context=ctx)
     ok = False
     try:
         futs = {ex.submit(_run_chunk, fn, ch): i for i, ch in enumerate(chunks)}
@@ -159,7 +164,7 @@ def _terminate(ex: ProcessPoolExecutor) -> None:
         ex.terminate_workers()
         return
     for p in list((getattr(ex, "_processes", None) or {}).values()):
-        p.terminate()
+        p.kill()  # SIGKILL: a worker stuck in C never runs a Python SIGTERM handler
 
 
 @contextmanager
