@@ -59,8 +59,8 @@ class RecorderNode(Node):
             specs.append((name, full, msg_class(msgtype), _qos(kind, depth)))
         self.io = self._native_io(specs, rt_priority) if native else None
         if self.io is None:
-            for (conn, full), (name, _, cls, qos) in zip(self._conns, specs):
-                self._subs[full] = self.create_subscription(cls, name, self._make_cb(conn, full), qos, raw=True)
+            for i, (name, full, cls, qos) in enumerate(specs):
+                self._subs[full] = self.create_subscription(cls, name, self._make_cb(i), qos, raw=True)
         else:
             self.create_timer(0.05, self._drain)
         self.receive = "native" if self.io is not None else "python"
@@ -105,14 +105,10 @@ class RecorderNode(Node):
         if not self._unmatched:
             self._match_timer.cancel()
 
-    def _make_cb(self, conn, topic: str):
-        write, counts, now = self.writer.write, self.counts, time.time_ns
-
-        def cb(data: bytes) -> None:
-            write(conn, now(), data)
-            counts[topic] += 1
-
-        return cb
+    def _make_cb(self, i: int):
+        """The Python receive's callback of topic ``i``: written with the time it is taken."""
+        write, now = self._write, time.time_ns
+        return lambda data: write(i, now(), data)
 
     def close(self) -> dict:
         """Stop taking, write what was taken, close the bag; the per-topic counts (and, with the
