@@ -79,30 +79,25 @@ def test_record_30s_run_every_published_sample_in_the_bag(nodes, ros_domain, tmp
     assert bag.counts == bag.metadata_counts == rec_st["recorded"]
     res = completeness(bag, plant_st, ctl_st)
     print("recording: " + ", ".join(f"{t} {v['recorded']}/{v['published']}" for t, v in res["topics"].items()))
-    # every hole in the recorded gap stamps is either a plant stall skip (its `stall` event, in
-    # the bag, says how many slots it skipped) or lies in a silence of the recorder's own
-    # reception of every 1 kHz topic (a stall of its vCPU, 336 ms once, idle: Fast DDS's
-    # shared-memory port queue then overflows): never a sample lost while it was receiving
-    hz = [bag.topic(t) for t in ("gap", "coil_current", "residual", "residual_f", "switch_state")]
-    rx = np.sort(np.concatenate([bag.log_ns[t] for t in hz]))
-    quiet = [(a, b) for a, b in zip(rx[:-1], rx[1:]) if b - a > 20_000_000]
+    # every slot missing from the recorded gap stamps is accounted for by counts none of which
+    # is the bag's: the slots the plant's stall skips moved its schedule on by and the slots a
+    # late warm-up skipped before sample 0 (the plant's counts; the latter once made a 2 ms hole
+    # between the warm-up and sample 0), DDS's own count of the samples lost on the way to the
+    # recorder (message-lost events: gaps in the writer's sequence numbers, e.g. Fast DDS's
+    # shared-memory port queue overflowing in a stall of the recorder's vCPU, 336 ms once,
+    # idle), and the recorder's buffer drops. Checked: one sample deleted from a real bag fails it.
     gs = bag.stamps_ns("gap")
-    holes = [(int(a), int(b)) for a, b in zip(gs[:-1], gs[1:]) if b - a > 1_000_000]
+    holes = [round((b - a) * 1e-6) for a, b in zip(gs[:-1], gs[1:]) if b - a > 1_000_000]  # ms
     events = [json.loads(m.data) for m in bag.messages[bag.topic("events")]]
-    skips = [round(e["skipped_s"] * 1e3) for e in events if e.get("kind") == "stall"]  # in order, ms
-    unexplained, j = [], 0
-    for a, b in holes:  # in order too: a hole is the next 1-3 stall skips (back to back: one hole)
-        ms = round((b - a) * 1e-6)
-        hit = next(((i, n) for i in range(j, len(skips)) for n in (1, 2, 3)
-                    if i + n <= len(skips) and sum(skips[i:i + n]) + 1 == ms), None)
-        if hit:
-            j = hit[0] + hit[1]
-        elif not any(qa < b + 50_000_000 and qb > a - 50_000_000 for qa, qb in quiet):
-            unexplained.append((a, b))
-    print(f"recording: holes in the gap stamps (ms) {[round((b - a) * 1e-6) for a, b in holes]}, plant stall "
-          f"skips {sum(e.get('kind') == 'stall' for e in events)}, recorder silences > 20 ms "
-          f"{[round((b - a) * 1e-6) for a, b in quiet]}")
-    assert not unexplained, (unexplained, quiet, skips, [round((b - a) * 1e-6) for a, b in holes])
+    skipped_slots = skipped  # the plant's count; its `stall` events in the bag say the same, unless
+    # the events writer's history (reliable, depth 50) overflowed in a long silence of the recorder
+    assert sum(round(e["skipped_s"] * 1e3) for e in events if e.get("kind") == "stall") <= skipped
+    lost, dropped = rec_st["lost"].get("/gap", 0), rec_st["dropped"].get("/gap", 0)
+    accounted = skipped_slots + plant_st["warmup_skipped"] + lost + dropped
+    print(f"recording: holes in the gap stamps (ms) {holes}; missing slots {sum(h - 1 for h in holes)} = stall "
+          f"skips {skipped_slots} + warm-up skip {plant_st['warmup_skipped']} + lost in transport {lost} + "
+          f"dropped {dropped}? (lost per topic {rec_st['lost']})")
+    assert sum(h - 1 for h in holes) == accounted, (holes, skipped_slots, plant_st["warmup_skipped"], lost, dropped)
     for topic, v in res["topics"].items():
         assert v["missing"] <= 0.02 * v["published"], f"{topic}: {v['missing']} published samples not in the bag ({res})"
     assert res["gap_stamps_increasing"]

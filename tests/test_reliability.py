@@ -229,16 +229,9 @@ def test_plant_paused_for_a_third_of_a_second_is_ridden_through(nodes, probe):
     assert ctl.poll() is None
 
 
-def test_late_command_event_holds_the_controllers_evidence(nodes, probe):
-    """The plant announces late commands (``late_command``); the controller then holds its
-    evidence. Part 1: commands made late by stopping the controller for 30 ms are counted and
-    announced by the plant. Part 2: a late_command event of 1.5 s holds a real fault's switch
-    (the 1.5 ms delay, which switches in ~0.1 s) until the hold is over, and the fault still
-    switches after it. Fails if the plant does not announce, or the controller ignores it."""
-    from std_msgs.msg import String
-
-    from gimc_ros.ros.qos import EVENTS_QOS
-
+def test_plant_announces_late_commands(nodes, probe):
+    """The plant announces late commands (``late_command`` events, counted on /diagnostics):
+    commands made late by stopping the controller for 30 ms. Fails if the plant does not announce."""
     nodes.start("plant", *REALTIME)
     ctl = nodes.start("controller")
     probe.wait_sim(1.5, timeout=60, procs=nodes)
@@ -254,19 +247,35 @@ def test_late_command_event_holds_the_controllers_evidence(nodes, probe):
     late = _wait(announced, 5.0, "a late_command event from the plant")
     assert late[0]["late_s"] > 3e-3, late
     _wait(lambda: last_diag(probe, "/plant_sim", "late_commands")[1]["late_commands"] >= 1, 5.0, "late_commands")
-    time.sleep(1.0)  # the stop's own hold (0.2 s + the stall) is over
+
+
+def test_late_command_event_holds_a_real_faults_switch(nodes, probe):
+    """A late_command event of 1.5 s holds a real fault's switch (the 1.5 ms delay, which switches
+    in ~0.1 s) for the capped hold, EVIDENCE_HOLD_MAX_S = 1 s of samples from the event's arrival,
+    and the fault still switches after it. In lockstep, where nothing else holds the evidence
+    (real time, a host stall may have started a hold the event only extends: a CI run's switch
+    came 0.9 s after it). Fails if the controller ignores the event or the hold never ends."""
+    from std_msgs.msg import String
+
+    from gimc_ros.control.stepper import EVIDENCE_HOLD_MAX_S
+    from gimc_ros.ros.qos import EVENTS_QOS
+
+    nodes.start("plant", "-p", "timing:=lockstep", "-p", "true_state_every:=5", "-p", "wait_for_subscribers:=2")
+    nodes.start("controller")
+    probe.wait_sim(1.0, timeout=60, procs=nodes)
     pub = probe.s.node.create_publisher(String, "events", EVENTS_QOS)
-    probe.s.wait_for(lambda: pub.get_subscription_count() >= 2, 5.0)  # the controller's and the probe's
+    assert probe.s.wait_for(lambda: pub.get_subscription_count() >= 2, 10.0), "controller and probe on events"
     n_active = len(_active_names(probe))
     pub.publish(String(data='{"kind": "late_command", "t_s": 0.0, "late_s": 1.5}'))
-    t_event = probe.t_sim
+    t_event = probe.t_sim  # at most the sample the controller took the event at
     ok, why = probe.s.set_param("/plant_sim", "delay_s", 0.0015)
     assert ok, why
-    _wait(lambda: "K" in _active_names(probe)[n_active:], 10.0, "the switch to K after the hold")
+    _wait(lambda: "K" in _active_names(probe)[n_active:], 20.0, "the switch to K after the hold")
     with probe.lock:
         t_switch = next(t for t, n in probe.active[n_active:] if n == "K")
-    # the hold: 1.5 s + evidence_hold_s 0.2 s from the event's arrival; without it, ~0.1 s
-    assert t_switch - t_event > 1.0, (t_event, t_switch)
+    print(f"late_command hold: event at t_sim {t_event:.3f} s, switch at {t_switch:.3f} s")
+    assert t_switch - t_event >= EVIDENCE_HOLD_MAX_S - 0.002, (t_event, t_switch)  # without the hold ~0.1 s
+    assert "K" not in _active_names(probe)[:n_active]  # the nominal plant did not switch before
 
 
 def test_bad_measurements_are_held_counted_and_reported(nodes, probe):

@@ -26,6 +26,7 @@ import sys
 import time
 
 import rclpy
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 
@@ -63,6 +64,7 @@ class RecorderNode(Node):
                 self._subs[full] = self.create_subscription(cls, name, self._make_cb(i), qos, raw=True)
         else:
             self.create_timer(0.05, self._drain)
+        self.lost = self._count_lost({full for name, full, _, _ in specs if TOPICS[name].qos == "sensor"})
         self.receive = "native" if self.io is not None else "python"
         self.get_logger().info(f"recording {', '.join(self.counts)} to {out} (receive: {self.receive})")
         # log each topic once its first publisher is matched (endpoint matching, not the graph):
@@ -87,6 +89,19 @@ class RecorderNode(Node):
             return None
         self._subs = {full: r for (_, full, _, _), r in zip(specs, readers)}
         return io
+
+    def _count_lost(self, fulls: set[str]) -> dict[str, int]:
+        """DDS's own count of the best-effort samples lost on their way to each reader (the
+        message-lost event: a gap in the writer's sequence numbers, e.g. a shared-memory port queue
+        that overflowed while this process did not run). Executor side; per topic, 0 until one."""
+        lost = dict.fromkeys(sorted(fulls), 0)
+        for full in lost:
+            def on_lost(info, full=full):
+                lost[full] = int(info.total_count)
+            cbs = SubscriptionEventCallbacks(message_lost=on_lost, use_default_callbacks=False)
+            for h in cbs.create_event_handlers(self.default_callback_group, self._subs[full].handle, full):
+                self.add_waitable(h)
+        return lost
 
     def _write(self, i: int, t_ns: int, data: bytes) -> None:
         conn, full = self._conns[i]
@@ -124,7 +139,10 @@ class RecorderNode(Node):
         self.get_logger().info("bag closed: " + ", ".join(f"{t} {n}" for t, n in self.counts.items()))
         if dropped:
             self.get_logger().warning(f"receive buffer full, messages dropped: {dropped}")
-        return {"recorded": dict(self.counts), "dropped": dropped, "receive": self.receive}
+        lost = {t: n for t, n in self.lost.items() if n}
+        if lost:
+            self.get_logger().warning(f"samples lost in transport (DDS message-lost events): {lost}")
+        return {"recorded": dict(self.counts), "dropped": dropped, "lost": dict(self.lost), "receive": self.receive}
 
 
 def main(argv=None) -> int:
