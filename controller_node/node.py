@@ -136,7 +136,7 @@ class ControllerNode(ControllerLifecycle, ControllerScenario, ControllerStatus, 
         self.lost = False
         self.lost_events = 0
         self._last_rx_mono = 0
-        self.plant_lockstep = False
+        self.plant_lockstep = None  # from the plant's latched 'start' event (None: not seen yet)
         self._plant_stall_n = 0  # set by the executor on a plant 'stall' event, taken by the loop
         self._ref_stamps = []  # the scenario's reference events: (stamp_ns, value), once sample 0 is known
         self._ref_i = 0

@@ -39,6 +39,7 @@ class ControllerStatus:
             "detector": st.detector, "energy": st.result.energy, "energy_threshold": st.energy_threshold,
             "evidence_holds": st.evidence_holds, "late_samples": self.late_samples, "own_stalls": self.own_stalls,
             "held_samples": st.held_samples,
+            "plant_timing": {None: "unknown", True: "lockstep", False: "realtime"}[self.plant_lockstep],
             "last_cause": st.last_cause,
             "stale": self.stale, "stale_events": self.stale_events,
             "lost_peer": self.lost, "lost_peer_events": self.lost_events,

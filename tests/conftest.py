@@ -206,8 +206,21 @@ class Probe:
         while self.t_sim < t:
             if procs is not None:
                 procs.alive()
-            assert time.monotonic() < end, f"simulation time {self.t_sim:.3f} s < {t} s after {timeout} s"
+            if time.monotonic() >= end:
+                raise AssertionError(f"simulation time {self.t_sim:.3f} s < {t} s after {timeout} s; "
+                                     + self._why_no_time(procs))
             time.sleep(0.05)
+
+    def _why_no_time(self, procs: NodeProcs | None) -> str:
+        """What the probe has seen, and the nodes' last log lines: why t_sim did not advance."""
+        with self.lock:
+            seen = (f"start event {'received' if self.stamp0 is not None else 'NOT received'}, "
+                    f"true_state {len(self.states)} (+{len(self._early)} before the start event), "
+                    f"events {[e.get('kind') for e in self.events][-10:]}")
+        if procs is not None:
+            for w, _, log in procs.procs:
+                seen += f"\n--- {w} log (tail) ---\n" + log.read_text()[-1500:]
+        return seen
 
     def contacts(self) -> list:
         with self.lock:

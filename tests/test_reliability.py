@@ -265,16 +265,43 @@ def test_late_command_event_holds_a_real_faults_switch(nodes, probe):
     probe.wait_sim(1.0, timeout=60, procs=nodes)
     pub = probe.s.node.create_publisher(String, "events", EVENTS_QOS)
     assert probe.s.wait_for(lambda: pub.get_subscription_count() >= 2, 10.0), "controller and probe on events"
+
+    def ctl_diag():
+        return last_diag(probe, "/controller", "held_samples")
+
+    # no hold of its own running when the event comes (a CI run's switch came 0.8 s after the
+    # event: an earlier hold, e.g. of late stamps before the controller knew the plant's timing):
+    # the controller knows the plant runs lockstep, and no sample was held between two reports
+    _wait(lambda: ctl_diag()[1].get("plant_timing") == "lockstep", 10.0, "the controller on the plant's lockstep")
+    def next_report(after):
+        return _wait(lambda: (d := ctl_diag())[0] > after[0] + 0.5 and d, 10.0, "the next controller report")
+
+    first = ctl_diag()
+    end = time.monotonic() + 30.0
+    while (d0 := next_report(first))[1]["held_samples"] != first[1]["held_samples"]:
+        assert time.monotonic() < end, f"the controller still holds its evidence: {first[1]} -> {d0[1]}"
+        first = d0
     n_active = len(_active_names(probe))
     pub.publish(String(data='{"kind": "late_command", "t_s": 0.0, "late_s": 1.5}'))
-    t_event = probe.t_sim  # at most the sample the controller took the event at
+    t_event = probe.t_sim
     ok, why = probe.s.set_param("/plant_sim", "delay_s", 0.0015)
     assert ok, why
     _wait(lambda: "K" in _active_names(probe)[n_active:], 20.0, "the switch to K after the hold")
+    t_switch_wall = time.time()
     with probe.lock:
         t_switch = next(t for t, n in probe.active[n_active:] if n == "K")
-    print(f"late_command hold: event at t_sim {t_event:.3f} s, switch at {t_switch:.3f} s")
-    assert t_switch - t_event >= EVIDENCE_HOLD_MAX_S - 0.002, (t_event, t_switch)  # without the hold ~0.1 s
+    _wait(lambda: ctl_diag()[0] > t_switch_wall, 10.0, "a controller report after the switch")
+    d1 = ctl_diag()[1]
+    with probe.lock:  # the report the controller sends at the switch itself (a transition)
+        at_switch = next(v for _, v in probe.diag["/controller"] if v.get("switches", 0) > d0[1]["switches"])
+    n_hold = round(EVIDENCE_HOLD_MAX_S * 1000)  # samples
+    held, held_at_switch = (d["held_samples"] - d0[1]["held_samples"] for d in (d1, at_switch))
+    # on the controller's own samples: the probe's t_sim lags its Python executor (beside two CPU
+    # hogs, lockstep at 4 kHz: the switch seemed 0.5 s after the event, with the 1 s hold complete)
+    print(f"late_command hold: {held} samples held, {held_at_switch} of them before the switch (probe's t_sim: "
+          f"event {t_event:.3f} s, switch {t_switch:.3f} s)")
+    assert n_hold <= held <= n_hold + 2, (held, d0[1], d1)  # the event's hold, capped; without it, 0
+    assert held_at_switch >= n_hold - 2, (held_at_switch, at_switch)  # no switch inside the hold
     assert "K" not in _active_names(probe)[:n_active]  # the nominal plant did not switch before
 
 
