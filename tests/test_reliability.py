@@ -441,3 +441,30 @@ def test_overload_on_both_cores_nothing_crashes_misses_counted_loop_recovers(nod
     g = probe.gaps(t_end - 1.0)
     assert len(g) > 50 and np.max(np.abs(g[:, 1] - X)) < 0.5e-3, (len(g), np.max(np.abs(g[:, 1] - X)))
     assert not _contacts_since(probe, t_end - 1.0), probe.contacts()
+
+
+def test_signals_during_shutdown_exit_0_with_whole_stats(nodes, probe, tmp_path):
+    """SIGTERMs every 10 ms after the SIGINT, until the stats file appears (a launcher escalating
+    while a node tears down): each node still exits 0 with its stats file whole (a SIGTERM in
+    the interpreter's own finalisation, after the file, would end it by SIGTERM, as any
+    process: not sent). Before the fix a
+    signal after the node's teardown woke a destroyed guard condition: a traceback, exit 1, no
+    stats (seen when gimc soak's stop escalated while a 3-minute run's probes were written)."""
+    import json
+
+    st = {w: tmp_path / f"{w}.json" for w in ("plant", "controller")}
+    procs = {"plant": nodes.start("plant", *REALTIME, node_args=("--stats-out", str(st["plant"]))),
+             "controller": nodes.start("controller", node_args=("--stats-out", str(st["controller"])))}
+    probe.wait_sim(1.0, timeout=60, procs=nodes)
+    for which, p in procs.items():
+        os.killpg(p.pid, signal.SIGINT)
+        end = time.monotonic() + 20.0
+        while p.poll() is None and not st[which].exists() and time.monotonic() < end:
+            time.sleep(0.01)
+            try:
+                os.killpg(p.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                break
+        assert p.wait(timeout=10) == 0, nodes.log(which)[-3000:]
+        assert "Traceback" not in nodes.log(which), nodes.log(which)[-3000:]
+        assert json.loads(st[which].read_text())["published"] > 0

@@ -22,7 +22,7 @@ def _cmd_param(args) -> int:
     from ..ros.session import RosSession, parse_value
 
     try:
-        with RosSession(domain=args.domain) as s:
+        with RosSession(domain=args.domain, spin=False) as s:
             if args.action == "get":
                 v = s.get_params(args.node, [args.name], timeout=args.timeout)[args.name]
                 print(f"{args.node} {args.name} = {v!r}")

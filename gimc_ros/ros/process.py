@@ -209,6 +209,7 @@ def spin_until_shutdown(node: Node, executor, stop: threading.Event, on_stop=Non
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        stop._wake = None  # the guard condition goes with the node: a later signal has nothing to wake
         if on_stop is not None:
             on_stop()
         try:

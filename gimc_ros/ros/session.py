@@ -37,10 +37,18 @@ class RosSession:
     """An rclpy context of its own, one node, a SingleThreadedExecutor spinning in a thread;
     blocking helpers for the parameter services and for subscriptions. Usable by tests too."""
 
-    def __init__(self, name: str = "gimc_cli", domain: int | None = None):
+    def __init__(self, name: str = "gimc_cli", domain: int | None = None, spin: bool = True):
         import rclpy
+        from rcl_interfaces.srv import DescribeParameters, GetParameters, SetParameters  # noqa: F401
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.node import Node
+        from rclpy.parameter import Parameter, parameter_value_to_python  # noqa: F401
+        from rclpy.type_support import check_is_valid_srv_type
+
+        # everything imported before the DDS participant exists: a process busy just after it
+        # joins makes the nodes' publish calls block (see docs/reliability.md, "Short-lived processes")
+        for t in (DescribeParameters, GetParameters, SetParameters):
+            check_is_valid_srv_type(t)
 
         apply_env(domain)
         self.context = rclpy.Context()
@@ -48,28 +56,45 @@ class RosSession:
         self.node = Node(f"{name}_{os.getpid()}", context=self.context)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
-        self._thread = threading.Thread(target=self._spin, daemon=True)
-        self._thread.start()
+        self._closing = False
+        # spin False (a short-lived command): no spinning thread, :meth:`call` spins in the caller.
+        # Measured beside the nodes, 30-40 calls each: clients whose executor spun in a thread left
+        # the nodes' participants sending to their dead shared-memory port after exit (the nodes'
+        # 1 kHz publish calls blocked 333 ms, 3-18 times per minute); spinning in the caller, 0
+        self._thread = threading.Thread(target=self._spin, daemon=True) if spin else None
+        if spin:
+            self._thread.start()
         self._clients = {}
 
     def _spin(self):
         from rclpy.executors import ExternalShutdownException
 
         try:
-            while self.context.ok():
+            while self.context.ok() and not self._closing:
                 self.executor.spin_once(timeout_sec=0.05)
         except (ExternalShutdownException, Exception):  # noqa: BLE001 - shutting down
             pass
 
     def close(self) -> None:
+        """Leave cleanly: stop spinning, destroy the clients and the node (DDS unregisters their
+        endpoints, so the servers' reliable writers unmatch them), then shut the context down.
+        Shutting the context down first (before 2026-12-17) left the endpoints to the lease: the
+        server's reliable replies then kept a node's DDS participant sending to this process's
+        dead shared-memory port, and its 1 kHz publish calls blocked for 333 ms, several times per
+        exiting ``gimc param`` (measured: 18 plant stalls of 333 ms for 40 CLI calls in 60 s; 0 after)."""
+        self._closing = True
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
         try:
-            self.context.try_shutdown()
-        except Exception:  # noqa: BLE001
-            pass
-        self._thread.join(timeout=2.0)
-        try:
+            for cli in self._clients.values():
+                self.node.destroy_client(cli)
+            self._clients = {}
             self.executor.shutdown(timeout_sec=1.0)
             self.node.destroy_node()
+        except Exception:  # noqa: BLE001 - leaving anyway
+            pass
+        try:
+            self.context.try_shutdown()
         except Exception:  # noqa: BLE001
             pass
 
@@ -98,8 +123,12 @@ class RosSession:
             done = threading.Event()
             fut = cli.call_async(request)
             fut.add_done_callback(lambda f, done=done: done.set())
-            left = end - time.monotonic()
-            if done.wait(max(0.05, min(attempt, left))):
+            wait_s = max(0.05, min(attempt, end - time.monotonic()))
+            if self._thread is None:  # spun here (the done callback would run only on a later spin)
+                self.executor.spin_until_future_complete(fut, timeout_sec=wait_s)
+                if fut.done():
+                    return fut.result()
+            elif done.wait(wait_s):
                 return fut.result()
             cli.remove_pending_request(fut)
             attempt = min(attempt * 2, 2.0)
