@@ -46,7 +46,7 @@ class RosSession:
         from rclpy.type_support import check_is_valid_srv_type
 
         # everything imported before the DDS participant exists: a process busy just after it
-        # joins makes the nodes' publish calls block (see docs/reliability.md, "Short-lived processes")
+        # joins makes the nodes' publish calls block (docs/reliability.md, "short-lived rclpy processes")
         for t in (DescribeParameters, GetParameters, SetParameters):
             check_is_valid_srv_type(t)
 
@@ -58,9 +58,9 @@ class RosSession:
         self.executor.add_node(self.node)
         self._closing = False
         # spin False (a short-lived command): no spinning thread, :meth:`call` spins in the caller.
-        # Measured beside the nodes, 30-40 calls each: clients whose executor spun in a thread left
-        # the nodes' participants sending to their dead shared-memory port after exit (the nodes'
-        # 1 kHz publish calls blocked 333 ms, 3-18 times per minute); spinning in the caller, 0
+        # Beside the nodes, 30 short-lived GetParameters clients in 45 s: spun from a thread, the
+        # nodes' publish calls blocked ~333 ms (3 plant stalls, controller holes up to 140 ms);
+        # spun in the caller, none (docs/reliability.md, "short-lived rclpy processes")
         self._thread = threading.Thread(target=self._spin, daemon=True) if spin else None
         if spin:
             self._thread.start()
@@ -77,11 +77,7 @@ class RosSession:
 
     def close(self) -> None:
         """Leave cleanly: stop spinning, destroy the clients and the node (DDS unregisters their
-        endpoints, so the servers' reliable writers unmatch them), then shut the context down.
-        Shutting the context down first (before 2026-12-17) left the endpoints to the lease: the
-        server's reliable replies then kept a node's DDS participant sending to this process's
-        dead shared-memory port, and its 1 kHz publish calls blocked for 333 ms, several times per
-        exiting ``gimc param`` (measured: 18 plant stalls of 333 ms for 40 CLI calls in 60 s; 0 after)."""
+        endpoints), then shut the context down (before 2026-12-17 the context went first)."""
         self._closing = True
         if self._thread is not None:
             self._thread.join(timeout=2.0)
