@@ -444,7 +444,7 @@ def test_overload_on_both_cores_nothing_crashes_misses_counted_loop_recovers(nod
 
 
 def test_signals_during_shutdown_exit_0_with_whole_stats(nodes, probe, tmp_path):
-    """SIGTERMs every 10 ms after the SIGINT, until the stats file appears (a launcher escalating
+    """SIGTERMs every 2 ms after the SIGINT, until the stats file appears (a launcher escalating
     while a node tears down): each node still exits 0 with its stats file whole (a SIGTERM in
     the interpreter's own finalisation, after the file, would end it by SIGTERM, as any
     process: not sent). Before the fix a
@@ -459,8 +459,10 @@ def test_signals_during_shutdown_exit_0_with_whole_stats(nodes, probe, tmp_path)
     for which, p in procs.items():
         os.killpg(p.pid, signal.SIGINT)
         end = time.monotonic() + 20.0
-        while p.poll() is None and not st[which].exists() and time.monotonic() < end:
-            time.sleep(0.01)
+        while time.monotonic() < end:
+            time.sleep(0.002)
+            if p.poll() is not None or st[which].exists():  # checked right before each signal
+                break
             try:
                 os.killpg(p.pid, signal.SIGTERM)
             except ProcessLookupError:
@@ -468,3 +470,33 @@ def test_signals_during_shutdown_exit_0_with_whole_stats(nodes, probe, tmp_path)
         assert p.wait(timeout=10) == 0, nodes.log(which)[-3000:]
         assert "Traceback" not in nodes.log(which), nodes.log(which)[-3000:]
         assert json.loads(st[which].read_text())["published"] > 0
+
+
+def test_stop_event_set_after_teardown_does_not_raise(ros_domain, monkeypatch):
+    """The deterministic half of the test above: after ``spin_until_shutdown`` has torn the node
+    down, ``StopEvent.set`` (what the signal handler calls) must not wake the destroyed guard
+    condition (it raised InvalidHandle inside the handler: exit 1 in the middle of --stats-out)."""
+    import gc
+
+    import rclpy
+    from conftest import node_env
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+
+    from gimc_ros.ros.process import StopEvent, spin_until_shutdown
+
+    for k, v in node_env(ros_domain).items():
+        if k.startswith("ROS_"):
+            monkeypatch.setenv(k, v)
+    rclpy.init(args=[], domain_id=ros_domain)  # the default context, as the nodes' main uses
+    try:
+        node = Node("stop_event_probe")
+        stop = StopEvent()
+        node.create_timer(0.05, stop.set)
+        spin_until_shutdown(node, SingleThreadedExecutor(), stop)  # returns torn down
+        assert stop.is_set() and not rclpy.ok()
+        stop.set()  # a second signal after the teardown
+    finally:
+        rclpy.try_shutdown()
+        gc.unfreeze()  # spin_until_shutdown froze and disabled the collector for a node's loop
+        gc.enable()
