@@ -34,7 +34,8 @@ def apply_env(domain: int | None) -> None:
 
 
 class RosSession:
-    """An rclpy context of its own, one node, a SingleThreadedExecutor spinning in a thread;
+    """An rclpy context of its own, one node, a SingleThreadedExecutor spinning in a thread
+    (``spin=False``: none; the service helpers spin in the caller, subscriptions get nothing);
     blocking helpers for the parameter services and for subscriptions. Usable by tests too."""
 
     def __init__(self, name: str = "gimc_cli", domain: int | None = None, spin: bool = True):
