@@ -99,3 +99,56 @@ def test_sensor_noise_model_is_seeded_gaussian():
     m2 = np.array([s2.measure() for _ in range(5000)]) - NOMINAL.gap_op_m
     assert np.array_equal(m1, m2)
     assert np.std(m1) == pytest.approx(2e-6, rel=0.05)
+
+
+def _reference_rk4_run(cfg, commands):
+    """A plain transcription of eq. (8)-(9) under RK4 with the stops, step by step (no fast
+    paths): the independent expectation for MaglevSimulator.advance."""
+    p = cfg.params
+    x, v = p.gap_op_m, 0.0
+    i = (x + p.x0_m) * math.sqrt(p.mass_kg * G_M_S2 / p.k_Nm2_A2)
+    contact, rows = None, []
+    for u in commands:
+        for _ in range(SUBSTEPS):
+            g0 = G_M_S2 + cfg.force_disturbance_N / p.mass_kg
+            km = p.k_Nm2_A2 / p.mass_kg
+
+            def acc(xx):
+                return g0 - km * (i * i) / (xx + p.x0_m) ** 2
+            a1 = acc(x)
+            x2, v2 = x + 0.5 * H_S * v, v + 0.5 * H_S * a1
+            a2 = acc(x2)
+            x3, v3 = x + 0.5 * H_S * v2, v + 0.5 * H_S * a2
+            a3 = acc(x3)
+            x4, v4 = x + H_S * v3, v + H_S * a3
+            a4 = acc(x4)
+            x, v = x + H_S / 6.0 * (v + 2 * v2 + 2 * v3 + v4), v + H_S / 6.0 * (a1 + 2 * a2 + 2 * a3 + a4)
+            if x <= p.gap_min_m:
+                x, v, contact = p.gap_min_m, 0.0, "touch"
+            elif x >= p.gap_max_m:
+                x, v, contact = p.gap_max_m, 0.0, "drop"
+            else:
+                contact = None
+            if contact == "touch" and a4 > 0 or contact == "drop" and a4 < 0:
+                x += 1e-9 if contact == "touch" else -1e-9
+        i = min(max(u, p.current_min_A), p.current_max_A)  # applied at the next sample (latency 1 Ts)
+        rows.append((x, v))
+    return rows
+
+
+def test_advance_equals_a_plain_rk4_through_touches_and_drops():
+    """advance() skips the stops and the queue when they have nothing to do: the trajectory must
+    still equal the plain transcription bit for bit, also while the ball sits on a stop, is pulled
+    off it, and falls onto the other one (a broken fast path differs at the first contact)."""
+    cfg = SimConfig(noise_std_m=0.0)
+    cmds = [2.0 if k % 700 < 40 else (0.0 if k % 900 < 60 else 0.9) for k in range(3000)]
+    ref = _reference_rk4_run(cfg, cmds)
+    s = MaglevSimulator(cfg)
+    got = []
+    for u in cmds:
+        s.advance()
+        s.command(u, 0.0)
+        got.append((s.gap_m, s.vel_m_s))
+    kinds = {e.kind for e in s.events}
+    assert {"touch", "drop", "release"} <= kinds, kinds
+    assert got == ref
