@@ -159,21 +159,17 @@ class MaglevSimulator:
 
     # -- dynamics ---------------------------------------------------------------------------
     def advance(self, n_substeps: int = SUBSTEPS) -> None:
-        """Once per sample: integrate ``n_substeps`` internal steps of 0.1 ms (default: one sample).
-
-        The stops (:meth:`_limit`) and the command queue (:meth:`_apply_due`) are visited only when
-        they have something to do; the arithmetic is the RK4 of (8)-(9), operation for operation."""
+        """Integrate ``n_substeps`` internal steps of 0.1 ms (default: one sample)."""
         p = self.p
         k_m = self.coil_gain * p.k_Nm2_A2 / self.mass_kg
-        x0, lo, hi = p.x0_m, p.gap_min_m, p.gap_max_m
+        x0 = p.x0_m
+        fd_m = self.force_disturbance_N / self.mass_kg
         h = H_S
-        g0 = G_M_S2 + self.force_disturbance_N / self.mass_kg
-        q_at = self._q_at
-        x, v = self.gap_m, self.vel_m_s
         for _ in range(n_substeps):
-            if self._q_n and q_at[self._q_head] <= self.substep:
-                self._apply_due()
+            self._apply_due()
             i2 = self.current_A * self.current_A
+            x, v = self.gap_m, self.vel_m_s
+            g0 = G_M_S2 + fd_m
             # RK4 on x' = v, v' = g + F_d/m - (k/m) i^2/(x+x0)^2 (current held over the step)
             a1 = g0 - k_m * i2 / (x + x0) ** 2
             x2 = x + 0.5 * h * v
@@ -188,10 +184,7 @@ class MaglevSimulator:
             x = x + h / 6.0 * (v + 2 * v2 + 2 * v3 + v4)
             v = v + h / 6.0 * (a1 + 2 * a2 + 2 * a3 + a4)
             self.substep += 1
-            if not (lo < x < hi) or self.contact is not None:  # on or at a stop (rare)
-                self._limit(x, v, a4)
-                x, v = self.gap_m, self.vel_m_s
-        self.gap_m, self.vel_m_s = x, v
+            self._limit(x, v, a4)
 
     def _limit(self, x: float, v: float, a: float) -> None:
         p = self.p
