@@ -81,7 +81,7 @@ class PlantSimNode(PlantHotPath, PlantStartup, PlantScenario, PlantStatus, Valid
         self.timing = v["timing"]
         self.lockstep = self.timing == "lockstep"
         self.lockstep_latency_s = v["lockstep_latency_s"]
-        self.sim = MaglevSimulator(SimConfig(params=NOMINAL, seed=v["seed"], **{n: v[n] for n in RUNTIME if n != "mass_kg"}))
+        self.sim = self._make_sim(SimConfig(params=NOMINAL, seed=v["seed"], **{n: v[n] for n in RUNTIME if n != "mass_kg"}))
         self.sim.mass_kg = v["mass_kg"]
         self.ticks = TickSchedule(self.period_ns)
         self._init_probes(probe)
@@ -111,6 +111,19 @@ class PlantSimNode(PlantHotPath, PlantStartup, PlantScenario, PlantStatus, Valid
         self._thread.start()
         self.get_logger().info(f"plant_sim: timing={self.timing}, mass={self.sim.mass_kg} kg, "
                                f"delay={self.sim.delay_s} s, noise={self.sim.noise_std_m} m")
+
+    def _make_sim(self, config: SimConfig) -> MaglevSimulator:
+        """The simulator: its step in C (:class:`gimc_ros.ros.sim_native.NativeMaglev`, checked
+        bit-identical at load) when the real-time hot path is native, else Python; a WARN with the
+        reason if the C cannot be built."""
+        if self.v["hot_path"] == "native" and not self.lockstep:
+            try:
+                from gimc_ros.ros.sim_native import NativeMaglev
+
+                return NativeMaglev(config)
+            except Exception as e:  # noqa: BLE001 - NativeUnavailable, or a build error: say why, run Python
+                self.get_logger().warning(f"native simulator step unavailable, the Python one runs instead: {e}")
+        return MaglevSimulator(config)
 
     def _init_probes(self, probe: bool) -> None:
         cap = self.n_samples if self.n_samples is not None else 600 * NS // self.period_ns

@@ -5,6 +5,7 @@ import time
 
 from gimc_ros.ros.diagnostics import diagnostic_array, rate_hz
 from gimc_ros.sim.realtime import percentiles_us
+from gimc_ros.sim.simulator import MaglevSimulator
 
 
 class PlantStatus:
@@ -36,6 +37,7 @@ class PlantStatus:
              "t_sim_s": sim.t_s, "gap_m": sim.gap_m, "contact": sim.contact or "none",
              "saturated_commands": sim.saturated_commands, "timing": self.timing, "mass_kg": sim.mass_kg,
              "delay_s": sim.delay_s, "hot_path": "native" if self.io else "python",
+             "simulator": "python" if type(sim) is MaglevSimulator else "native",
              "wake_lead_us": self.ticks.lead_ns * 1e-3}
         late = percentiles_us(self._late.latest(1000))
         lat = percentiles_us(self._lat.since_last())

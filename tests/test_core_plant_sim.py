@@ -101,6 +101,11 @@ def test_sensor_noise_model_is_seeded_gaussian():
     assert np.std(m1) == pytest.approx(2e-6, rel=0.05)
 
 
+def _acc(x, g0, km, i, x0):
+    """(8)-(9): x'' = g + F_d/m - (k/m) i^2 / (x + x0)^2."""
+    return g0 - km * (i * i) / (x + x0) ** 2
+
+
 def _reference_rk4_run(cfg, commands):
     """A plain transcription of eq. (8)-(9) under RK4 with the stops, step by step (no fast
     paths): the independent expectation for MaglevSimulator.advance."""
@@ -112,16 +117,13 @@ def _reference_rk4_run(cfg, commands):
         for _ in range(SUBSTEPS):
             g0 = G_M_S2 + cfg.force_disturbance_N / p.mass_kg
             km = p.k_Nm2_A2 / p.mass_kg
-
-            def acc(xx):
-                return g0 - km * (i * i) / (xx + p.x0_m) ** 2
-            a1 = acc(x)
+            a1 = _acc(x, g0, km, i, p.x0_m)
             x2, v2 = x + 0.5 * H_S * v, v + 0.5 * H_S * a1
-            a2 = acc(x2)
+            a2 = _acc(x2, g0, km, i, p.x0_m)
             x3, v3 = x + 0.5 * H_S * v2, v + 0.5 * H_S * a2
-            a3 = acc(x3)
+            a3 = _acc(x3, g0, km, i, p.x0_m)
             x4, v4 = x + H_S * v3, v + H_S * a3
-            a4 = acc(x4)
+            a4 = _acc(x4, g0, km, i, p.x0_m)
             x, v = x + H_S / 6.0 * (v + 2 * v2 + 2 * v3 + v4), v + H_S / 6.0 * (a1 + 2 * a2 + 2 * a3 + a4)
             if x <= p.gap_min_m:
                 x, v, contact = p.gap_min_m, 0.0, "touch"

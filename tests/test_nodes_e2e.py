@@ -344,7 +344,7 @@ def test_realtime_1khz_every_sample_published_and_answered(nodes, probe, tmp_pat
         assert abs(slots - w["expected"]) <= 0.01 * w["expected"] + 20, figures
         assert 0 < w["answered"] <= w["published"] + 1, figures  # + the sample in flight at a snapshot
     _, last = probe.diag["/plant_sim"][n0 + 15]
-    assert last["hot_path"] == c["hot_path"] == hot_path, (last, c)  # no silent fallback
+    assert last["hot_path"] == c["hot_path"] == last["simulator"] == hot_path, (last, c)  # no silent fallback
     assert last["answered"] <= last["published"], figures  # totals: never an answer before its sample
     # the only commands that answer no sample are the controller's coil-off on a lost peer
     # (a VM stall longer than lost_peer_timeout_s)
