@@ -3,8 +3,9 @@
 Two paths with one timing model. ``hot_path: native`` (the real-time default):
 :class:`gimc_ros.ros.plant_native.PlantIO` sleeps, publishes and waits in one C call without the
 GIL. ``python`` (and lockstep): :class:`gimc_ros.ros.hotpath.HotReader`/``HotWriter`` and
-:class:`gimc_ros.sim.ticks.TickSchedule`. Either way the simulator is Python: the commands taken
-are applied here at their arrival offsets, and the node integrates the next sample right after.
+:class:`gimc_ros.sim.ticks.TickSchedule`. Either way the commands taken are queued in the
+simulator here at their arrival offsets, and the node integrates the next sample right after (the
+simulator's step in C on the native path: :class:`gimc_ros.ros.sim_native.NativeMaglev`).
 """
 from __future__ import annotations
 

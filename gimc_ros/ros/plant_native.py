@@ -3,7 +3,8 @@
 :class:`PlantIO` wraps rclpy's own gap publisher and command subscription (their rcl pointers);
 :meth:`PlantIO.cycle` sleeps to the tick, publishes the gap on t_k and waits for the command in
 one foreign call (GIL released), and leaves what it took in :attr:`PlantIO.out`. The simulator
-and everything else of the plant stay Python (``plant_sim_node``).
+(its step: :mod:`gimc_ros.ros.sim_native`) and everything else of the plant are driven from
+``plant_sim_node``.
 """
 from __future__ import annotations
 

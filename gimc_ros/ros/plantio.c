@@ -5,8 +5,8 @@
  * sensor_msgs/Range template (gimc_ros/ros/cdr.py RangePacker), publish it, then wait on the
  * command subscription (an rcl wait set of its own) until the command echoing t_k arrives or
  * ``until_ns``, taking every command meanwhile: stamp, effort[0] and the arrival instant go to
- * the caller's pio_out_t. The simulator stays Python (plant_sim_node.node): it applies what was
- * taken and integrates the sample after the call. A wake-up later than ``stall_ns`` after the
+ * the caller's pio_out_t. The simulator is not here (plant_sim_node.node; its step is simstep.c):
+ * the caller queues what was taken and integrates the sample after the call. A wake-up later than ``stall_ns`` after the
  * deadline returns PIO_STALLED before anything is published: the caller moves its schedule on
  * and calls again with the new deadline and stamp.
  *
