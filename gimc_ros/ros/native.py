@@ -82,9 +82,11 @@ def library_path(source: Path = SOURCE) -> Path:
     return cache / f"{source.stem}-{key}.so"
 
 
-def build_and_load(source: Path) -> ctypes.CDLL:
-    """The library of ``source`` (gcc on first use, then cached), loaded; NativeUnavailable with
-    the reason. Used for hotloop.c here and plantio.c (:mod:`gimc_ros.ros.plant_native`)."""
+def build_and_load(source: Path, loader=ctypes.CDLL) -> ctypes.CDLL:
+    """The library of ``source`` (gcc on first use, then cached), loaded by ``loader``
+    (``ctypes.CDLL``: calls release the GIL; ``ctypes.PyDLL``: they keep it, for calls of a
+    microsecond); NativeUnavailable with the reason. Used for hotloop.c here, plantio.c
+    (:mod:`gimc_ros.ros.plant_native`) and simstep.c (:mod:`gimc_ros.ros.sim_native`)."""
     path = library_path(source)
     if not path.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -97,7 +99,7 @@ def build_and_load(source: Path) -> ctypes.CDLL:
             if os.path.exists(tmp):
                 os.unlink(tmp)
     try:
-        return ctypes.CDLL(str(path))
+        return loader(str(path))
     except OSError as e:
         raise NativeUnavailable(f"cannot load {path}: {e}") from e
 

@@ -4,7 +4,9 @@
 (RK4 of (8)-(9), the command queue, the stops) runs in C: about 1 us a sample instead of the
 Python's 12-20 us (issue 10: the plant's CPU). The state lives in a ctypes structure behind the
 same attributes; the sensor (seeded noise), the faults' parameters and the events stay Python.
-:func:`load` builds the library (gcc, cached like the other native parts) and checks it against
+:func:`load` builds the library (gcc, cached like the other native parts; loaded as a
+``PyDLL``: a call of a microsecond keeps the GIL, so the loop thread offers no other thread the
+GIL in the middle of a sample) and checks it against
 the Python simulator through touches, drops, saturation and a changing delay: bit-identical or
 :class:`~gimc_ros.ros.native.NativeUnavailable`.
 """
@@ -94,7 +96,7 @@ def load() -> ctypes.CDLL:
     :class:`MaglevSimulator`. Raises :class:`NativeUnavailable` with the reason."""
     global _LIB
     if _LIB is None:
-        lib = build_and_load(SOURCE)
+        lib = build_and_load(SOURCE, ctypes.PyDLL)  # ~1 us calls: keep the GIL, no hand-off point mid-sample
         vp = ctypes.POINTER(_State)
         declare(lib, {"ms_advance": ([vp, _i64, _d, _d], None), "ms_command": ([vp, _d, _d, _d], None),
                       "ms_size": ([], _i64)})
