@@ -81,8 +81,6 @@ class PlantSimNode(PlantHotPath, PlantStartup, PlantScenario, PlantStatus, Valid
         self.timing = v["timing"]
         self.lockstep = self.timing == "lockstep"
         self.lockstep_latency_s = v["lockstep_latency_s"]
-        self.sim = self._make_sim(SimConfig(params=NOMINAL, seed=v["seed"], **{n: v[n] for n in RUNTIME if n != "mass_kg"}))
-        self.sim.mass_kg = v["mass_kg"]
         self.ticks = TickSchedule(self.period_ns)
         self._init_probes(probe)
         self.trace_out = trace_out
@@ -100,6 +98,8 @@ class PlantSimNode(PlantHotPath, PlantStartup, PlantScenario, PlantStatus, Valid
         self.pub_state = HotWriter(self, JointState, "true_state", SENSOR_QOS)
         self.sub_cmd = HotReader(self, JointState, "coil_current", LOOP_READER_QOS)
         self._init_io()
+        self.sim = self._make_sim(SimConfig(params=NOMINAL, seed=v["seed"], **{n: v[n] for n in RUNTIME if n != "mass_kg"}))
+        self.sim.mass_kg = v["mass_kg"]
         self.pub_events = self.create_publisher(String, "events", EVENTS_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", DIAG_QOS)
         self.create_service(Trigger, "~/reset", self._on_reset)
@@ -114,9 +114,9 @@ class PlantSimNode(PlantHotPath, PlantStartup, PlantScenario, PlantStatus, Valid
 
     def _make_sim(self, config: SimConfig) -> MaglevSimulator:
         """The simulator: its step in C (:class:`gimc_ros.ros.sim_native.NativeMaglev`, checked
-        bit-identical at load) when the real-time hot path is native, else Python; a WARN with the
-        reason if the C cannot be built."""
-        if self.v["hot_path"] == "native" and not self.lockstep:
+        bit-identical at load) when the native real-time I/O loaded (:meth:`_init_io`), else
+        Python; a WARN with the reason if the C cannot be built."""
+        if self.io is not None:
             try:
                 from gimc_ros.ros.sim_native import NativeMaglev
 

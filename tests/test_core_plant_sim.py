@@ -139,9 +139,9 @@ def _reference_rk4_run(cfg, commands):
 
 
 def test_advance_equals_a_plain_rk4_through_touches_and_drops():
-    """advance() skips the stops and the queue when they have nothing to do: the trajectory must
-    still equal the plain transcription bit for bit, also while the ball sits on a stop, is pulled
-    off it, and falls onto the other one (a broken fast path differs at the first contact)."""
+    """advance() equals a plain transcription of RK4 with the stops bit for bit, also while the
+    ball sits on a stop, is pulled off it, and falls onto the other one (a fast path that skips
+    the stops while the ball rests on one, tried by hand, differs at the first contact)."""
     cfg = SimConfig(noise_std_m=0.0)
     cmds = [2.0 if k % 700 < 40 else (0.0 if k % 900 < 60 else 0.9) for k in range(3000)]
     ref = _reference_rk4_run(cfg, cmds)

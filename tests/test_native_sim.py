@@ -13,7 +13,7 @@ import pytest
 
 from gimc_ros.control.design import GimcDesign, load_threshold
 from gimc_ros.control.stepper import GimcStepper
-from gimc_ros.ros import sim_native  # no rclpy: ctypes and gcc only
+from gimc_ros.ros import sim_native  # no ROS processes: gcc (against the wheels' rcl) and ctypes
 from gimc_ros.sim.simulator import MaglevSimulator, SimConfig
 
 
@@ -80,3 +80,24 @@ def test_attributes_read_and_write_through(lib):
     s.command(0.0, 0.0)
     s.advance(3000)  # free fall onto the support
     assert s.contact == "drop" and s.events[-1].kind == "drop" and s.gap_m == s.p.gap_max_m
+
+
+def test_full_queue_and_long_advances_match(lib):
+    """The queue's overflow (more than QUEUE_LEN commands pending: the oldest dropped; a C that
+    drops the newest instead, tried by hand, fails here) and advances longer than a sample and
+    than the C event buffer (2000 substeps, through a drop, a release and a touch) as in Python."""
+    from gimc_ros.sim.simulator import QUEUE_LEN
+    a, b = MaglevSimulator(SimConfig(seed=2)), sim_native.NativeMaglev(SimConfig(seed=2), lib=lib)
+    for sim in (a, b):
+        for j in range(QUEUE_LEN + 77):  # one sample's worth of commands, each due later than the last
+            sim.command(0.2 + 1e-3 * (j % 1500), 1e-4 * j)
+    rows = {id(s): [] for s in (a, b)}
+    for sim in (a, b):
+        for _ in range(300):
+            sim.advance(37)
+            rows[id(sim)].append((sim.gap_m, sim.vel_m_s, sim.current_A, sim.contact, sim.saturated_commands))
+        sim.command(2.5, 0.0)
+        sim.advance(2000)  # pulled onto the magnet and held there
+        rows[id(sim)].append((sim.gap_m, sim.vel_m_s, sim.current_A, sim.contact))
+    assert rows[id(a)] == rows[id(b)]
+    assert a.events == b.events and len(a.events) >= 2, a.events[:4]

@@ -66,15 +66,19 @@ class NativeMaglev(MaglevSimulator):
         self._ps = ctypes.pointer(s)
         self._adv, self._cmd = self._lib.ms_advance, self._lib.ms_command
         super().__init__(config, gap_m)
+        del self._q_at, self._q_val, self._q_head, self._q_n  # the queue is the C one
 
     def advance(self, n_substeps: int = SUBSTEPS) -> None:
         """Once per sample: integrate ``n_substeps`` steps of 0.1 ms in C (k/m and g + F_d/m
         computed here, as :meth:`MaglevSimulator.advance` computes them)."""
         p = self.p
-        self._adv(self._ps, n_substeps, self.coil_gain * p.k_Nm2_A2 / self.mass_kg,
-                  G_M_S2 + self.force_disturbance_N / self.mass_kg)
-        if self._s.n_events:
-            self._drain_events()
+        k_m, g0 = self.coil_gain * p.k_Nm2_A2 / self.mass_kg, G_M_S2 + self.force_disturbance_N / self.mass_kg
+        while n_substeps > 0:  # at most one event a substep: drained before the C buffer can fill
+            m = n_substeps if n_substeps < MAX_EVENTS else MAX_EVENTS
+            self._adv(self._ps, m, k_m, g0)
+            if self._s.n_events:
+                self._drain_events()
+            n_substeps -= m
 
     def command(self, current_A: float, latency_s: float = 0.0) -> None:
         """Once per command: queue it in C (see :meth:`MaglevSimulator.command`)."""
