@@ -2,7 +2,8 @@
 
 Two paths with one timing model. ``hot_path: native`` (the real-time default):
 :class:`gimc_ros.ros.plant_native.PlantIO` sleeps, publishes and waits in one C call without the
-GIL. ``python`` (and lockstep): :class:`gimc_ros.ros.hotpath.HotReader`/``HotWriter`` and
+GIL, and publishes ``true_state`` in the same call, after the command. ``python`` (and lockstep):
+:class:`gimc_ros.ros.hotpath.HotReader`/``HotWriter`` and
 :class:`gimc_ros.sim.ticks.TickSchedule`. Either way the commands taken are queued in the
 simulator here at their arrival offsets, and the node integrates the next sample right after (the
 simulator's step in C on the native path: :class:`gimc_ros.ros.sim_native.NativeMaglev`).
@@ -31,7 +32,8 @@ class PlantHotPath:
         try:
             from gimc_ros.ros.plant_native import PlantIO
 
-            self.io = PlantIO(self.context.handle, self.sub_cmd.handle, self.pub_gap.pub.handle, self._gap_buf)
+            self.io = PlantIO(self.context.handle, self.sub_cmd.handle, self.pub_gap.pub.handle, self._gap_buf,
+                              self.pub_state.pub.handle, self._state_buf)
         except Exception as e:  # noqa: BLE001 - NativeUnavailable, or an rcl error: say why, run Python
             self.get_logger().warning(f"hot_path native unavailable, the Python path runs instead: {e}")
             return
@@ -39,14 +41,16 @@ class PlantHotPath:
 
     # ---------------------------------------------------------------- one real-time sample
     def _sample_native(self, k: int, gap: float) -> bool:
-        """Once per sample: sleep, publish sample k on t_k, wait for its command (one C call),
-        then apply what came. False if rclpy shut down under the call."""
-        io, ticks, out, P = self.io, self.ticks, self.io.out, self.period_ns
+        """Once per sample: sleep, publish sample k on t_k, wait for its command, then true_state
+        if due (one C call), then apply what came. False if rclpy shut down under the call."""
+        io, ticks, out, P, sim = self.io, self.ticks, self.io.out, self.period_ns, self.sim
         stall = 0  # how late the wake-up was, if it was a stall (then the lateness recorded)
+        state = k % self._state_every == 0  # the state at t_k: nothing is integrated before the call returns
+        x, v, i = (sim.gap_m, sim.vel_m_s, sim.current_A) if state else (0.0, 0.0, 0.0)
         while True:
             dl = ticks.deadline_ns(k)
             s, ns = divmod(self._t0_wall + k * P, NS)
-            rc = io.cycle(ticks.wake_ns(), dl, ticks.stall_ns, s, ns, gap, dl + P - ticks.cutoff_ns)
+            rc = io.cycle(ticks.wake_ns(), dl, ticks.stall_ns, s, ns, gap, dl + P - ticks.cutoff_ns, state, x, v, i)
             skip = ticks.woke(out.woke_ns)
             if rc != STALLED:
                 break
@@ -59,8 +63,10 @@ class PlantHotPath:
         for i in range(out.n):  # the commands before the bookkeeping: "apply" is arrival -> applied
             self._apply(sec[i], nsec[i], cur[i], arr[i])
         self._record_lateness(k, stall or out.pub0_ns - dl)
-        self._keep_state(k, gap)
-        self._after_command(k)
+        if self.trace is not None:
+            self._trace_row(k, gap)
+        if self._late_max and k - self._late_post_k >= LATE_EVERY:
+            self._announce_late(k)
         return True
 
     def _sample_python(self, k: int, gap: float) -> bool:
@@ -107,12 +113,18 @@ class PlantHotPath:
             self.probe["pub"].put(k, p1 - p0)
             self.probe["slot"].put(k, k + self.ticks.skipped_ns // self.period_ns)
 
+    def _trace_row(self, k: int, gap: float) -> None:
+        """Once per sample, with --trace-out: sample k's row (the state at t_k: nothing has been
+        integrated since)."""
+        sim = self.sim
+        self.trace.put(k, self._t0_wall + k * self.period_ns, gap, sim.gap_m, sim.current_A)
+
     def _keep_state(self, k: int, gap: float) -> None:
-        """Once per sample: the trace row and true_state packed (the state at t_k: nothing has
-        been integrated since; sent after the command)."""
+        """Once per sample (Python path and lockstep): the trace row and true_state packed (the
+        state at t_k; sent after the command)."""
         sim = self.sim
         if self.trace is not None:
-            self.trace.put(k, self._t0_wall + k * self.period_ns, gap, sim.gap_m, sim.current_A)
+            self._trace_row(k, gap)
         if k % self._state_every == 0:
             self._state_buf.pack(*divmod(self._t0_wall + k * self.period_ns, NS), sim.gap_m, sim.vel_m_s, sim.current_A)
             self._state_due = True

@@ -248,7 +248,7 @@ class StatePacker:
             b += b"\x00" * 8
         self.buf = b
         self.size = len(b)
-        self._offs = tuple(offs)
+        self._offs = self.offsets = tuple(offs)  #: byte offsets of position[0], velocity[0], effort[0]
         self._ps = _I32U32.pack_into
         self._pf = _F64.pack_into
 
