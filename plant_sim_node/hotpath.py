@@ -2,7 +2,7 @@
 
 Two paths with one timing model. ``hot_path: native`` (the real-time default):
 :class:`gimc_ros.ros.plant_native.PlantIO` sleeps, publishes and waits in one C call without the
-GIL, and publishes ``true_state`` in the same call, after the command. ``python`` (and lockstep):
+GIL; ``true_state`` goes out from C too, once the commands are queued. ``python`` (and lockstep):
 :class:`gimc_ros.ros.hotpath.HotReader`/``HotWriter`` and
 :class:`gimc_ros.sim.ticks.TickSchedule`. Either way the commands taken are queued in the
 simulator here at their arrival offsets, and the node integrates the next sample right after (the
@@ -41,16 +41,14 @@ class PlantHotPath:
 
     # ---------------------------------------------------------------- one real-time sample
     def _sample_native(self, k: int, gap: float) -> bool:
-        """Once per sample: sleep, publish sample k on t_k, wait for its command, then true_state
-        if due (one C call), then apply what came. False if rclpy shut down under the call."""
-        io, ticks, out, P, sim = self.io, self.ticks, self.io.out, self.period_ns, self.sim
+        """Once per sample: sleep, publish sample k on t_k, wait for its command (one C call),
+        apply what came, then true_state if due (C). False if rclpy shut down under the call."""
+        io, ticks, out, P = self.io, self.ticks, self.io.out, self.period_ns
         stall = 0  # how late the wake-up was, if it was a stall (then the lateness recorded)
-        state = k % self._state_every == 0  # the state at t_k: nothing is integrated before the call returns
-        x, v, i = (sim.gap_m, sim.vel_m_s, sim.current_A) if state else (0.0, 0.0, 0.0)
         while True:
             dl = ticks.deadline_ns(k)
             s, ns = divmod(self._t0_wall + k * P, NS)
-            rc = io.cycle(ticks.wake_ns(), dl, ticks.stall_ns, s, ns, gap, dl + P - ticks.cutoff_ns, state, x, v, i)
+            rc = io.cycle(ticks.wake_ns(), dl, ticks.stall_ns, s, ns, gap, dl + P - ticks.cutoff_ns)
             skip = ticks.woke(out.woke_ns)
             if rc != STALLED:
                 break
@@ -62,6 +60,9 @@ class PlantHotPath:
         sec, nsec, cur, arr = io.cmds
         for i in range(out.n):  # the commands before the bookkeeping: "apply" is arrival -> applied
             self._apply(sec[i], nsec[i], cur[i], arr[i])
+        if k % self._state_every == 0:  # the state at t_k: commands only queue, nothing is integrated yet
+            sim = self.sim
+            io.state(s, ns, sim.gap_m, sim.vel_m_s, sim.current_A)
         self._record_lateness(k, stall or out.pub0_ns - dl)
         if self.trace is not None:
             self._trace_row(k, gap)

@@ -1,9 +1,9 @@
 """The plant's native I/O: ``gimc_ros/ros/plantio.c`` built, loaded and called once per sample.
 
 :class:`PlantIO` wraps rclpy's own gap publisher and command subscription (their rcl pointers);
-:meth:`PlantIO.cycle` sleeps to the tick, publishes the gap on t_k, waits for the command and then
-publishes ``true_state`` if asked, in one foreign call (GIL released), and leaves what it took in
-:attr:`PlantIO.out`. The simulator
+:meth:`PlantIO.cycle` sleeps to the tick, publishes the gap on t_k and waits for the command in
+one foreign call (GIL released), and leaves what it took in :attr:`PlantIO.out`;
+:meth:`PlantIO.state` publishes ``true_state`` from C once the commands are queued. The simulator
 (its step: :mod:`gimc_ros.ros.sim_native`) and everything else of the plant are driven from
 ``plant_sim_node``.
 """
@@ -42,8 +42,9 @@ def load() -> ctypes.CDLL:
                               ctypes.c_int),
                "pio_attach_state": ([vp, vp, ctypes.c_char_p, ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_int],
                                     ctypes.c_int),
-               "pio_cycle": ([vp, i64, i64, i64, ctypes.c_int32, ctypes.c_uint32, ctypes.c_float, i64, ctypes.c_int32,
-                              ctypes.c_double, ctypes.c_double, ctypes.c_double], ctypes.c_int),
+               "pio_cycle": ([vp, i64, i64, i64, ctypes.c_int32, ctypes.c_uint32, ctypes.c_float, i64], ctypes.c_int),
+               "pio_state": ([vp, ctypes.c_int32, ctypes.c_uint32, ctypes.c_double, ctypes.c_double, ctypes.c_double],
+                             ctypes.c_int),
                "pio_take": ([vp], ctypes.c_int), "pio_effort0": ([ctypes.c_char_p, i64], ctypes.c_double)}
         declare(lib, sig)
         _LIB = lib
@@ -74,15 +75,20 @@ class PlantIO:
                 raise NativeUnavailable(f"pio_attach_state failed ({r})")
         self._cycle = self.lib.pio_cycle
         self._take = self.lib.pio_take
+        self._state = self.lib.pio_state
         #: views of out's command arrays, bound once (a field access builds a new ctypes object)
         self.cmds = (self.out.sec, self.out.nsec, self.out.current, self.out.arrival_ns)
 
     def cycle(self, wake_ns: int, deadline_ns: int, stall_ns: int, sec: int, nsec: int, gap_m: float,
-              until_ns: int, state: bool = False, x_m: float = 0.0, v_m_s: float = 0.0, i_A: float = 0.0) -> int:
-        """Once per sample: sleep, publish on the deadline, wait for its command, then true_state
-        (stamp sec/nsec, the true state x_m, v_m_s, i_A) if ``state`` (see plantio.c).
+              until_ns: int) -> int:
+        """Once per sample: sleep, publish on the deadline, wait for its command (see plantio.c).
         0, :data:`STALLED` (nothing published), or a negative error (rclpy shut down)."""
-        return self._cycle(self.h, wake_ns, deadline_ns, stall_ns, sec, nsec, gap_m, until_ns, state, x_m, v_m_s, i_A)
+        return self._cycle(self.h, wake_ns, deadline_ns, stall_ns, sec, nsec, gap_m, until_ns)
+
+    def state(self, sec: int, nsec: int, x_m: float, v_m_s: float, i_A: float) -> int:
+        """Once per sample when due, after the commands are queued: true_state (stamp sec/nsec,
+        the true gap, velocity and current at t_k) published from C; 0, or negative on error."""
+        return self._state(self.h, sec, nsec, x_m, v_m_s, i_A)
 
     def take(self) -> int:
         """The commands waiting now, without waiting (into :attr:`out`)."""

@@ -5,9 +5,9 @@
  * sensor_msgs/Range template (gimc_ros/ros/cdr.py RangePacker), publish it, then wait on the
  * command subscription (an rcl wait set of its own) until the command echoing t_k arrives or
  * ``until_ns``, taking every command meanwhile: stamp, effort[0] and the arrival instant go to
- * the caller's pio_out_t; then, if asked, the monitoring stream true_state (a serialised
+ * the caller's pio_out_t. pio_state() publishes the monitoring stream true_state (a serialised
  * sensor_msgs/JointState template, gimc_ros/ros/cdr.py StatePacker: stamp and three values
- * patched), after the command so that it never delays it. The simulator is not here (plant_sim_node.node; its step is simstep.c):
+ * patched); the caller calls it once the commands are queued, so that it never delays them. The simulator is not here (plant_sim_node.node; its step is simstep.c):
  * the caller queues what was taken and integrates the sample after the call. A wake-up later than ``stall_ns`` after the
  * deadline returns PIO_STALLED before anything is published: the caller moves its schedule on
  * and calls again with the new deadline and stamp.
@@ -166,11 +166,10 @@ int pio_attach_state(pio_t *h, void *pub, const uint8_t *tmpl, int len, int off_
 }
 
 /* Once per sample (real time): sleep to wake_ns; PIO_STALLED if that was more than stall_ns
- * after deadline_ns; else spin to deadline_ns, publish (stamp sec/nsec, range gap_m), wait for
- * the command echoing the stamp until until_ns, then, if ``state``, publish true_state (same
- * stamp; the true gap x_m, velocity v_m_s and current i_A at t_k). */
+ * after deadline_ns; else spin to deadline_ns, publish (stamp sec/nsec, range gap_m), and wait
+ * for the command echoing the stamp until until_ns. */
 int pio_cycle(pio_t *h, int64_t wake_ns, int64_t deadline_ns, int64_t stall_ns, int32_t sec, uint32_t nsec,
-              float gap_m, int64_t until_ns, int32_t state, double x_m, double v_m_s, double i_A) {
+              float gap_m, int64_t until_ns) {
   pio_out_t *o = h->out;
   o->n = 0; o->got = 0;
   if (!h->ready) return -1;
@@ -183,14 +182,18 @@ int pio_cycle(pio_t *h, int64_t wake_ns, int64_t deadline_ns, int64_t stall_ns, 
   o->pub0_ns = now;
   rcl_publish_serialized_message(h->pub, &h->m_gap, NULL);
   o->pub1_ns = mono_ns();
-  int r = wait_command(h, (int64_t)sec * NS + nsec, until_ns);
-  if (r == PIO_OK && state && h->pub_state) {
-    double val[3] = {x_m, v_m_s, i_A};
-    memcpy(h->state + 4, &sec, 4); memcpy(h->state + 8, &nsec, 4);
-    for (int j = 0; j < 3; j++) memcpy(h->state + h->off_state[j], &val[j], 8);
-    rcl_publish_serialized_message(h->pub_state, &h->m_state, NULL);
-  }
-  return r;
+  return wait_command(h, (int64_t)sec * NS + nsec, until_ns);
+}
+
+/* Once per sample when due, after the commands are queued: true_state with the gap's stamp
+ * sec/nsec and the true gap x_m, velocity v_m_s and current i_A at t_k. -1 if not attached. */
+int pio_state(pio_t *h, int32_t sec, uint32_t nsec, double x_m, double v_m_s, double i_A) {
+  if (!h->pub_state) return -1;
+  double val[3] = {x_m, v_m_s, i_A};
+  memcpy(h->state + 4, &sec, 4); memcpy(h->state + 8, &nsec, 4);
+  for (int j = 0; j < 3; j++) memcpy(h->state + h->off_state[j], &val[j], 8);
+  if (rcl_publish_serialized_message(h->pub_state, &h->m_state, NULL) != RCL_RET_OK) { rcutils_reset_error(); return -2; }
+  return 0;
 }
 
 /* Take what is waiting, without waiting (commands that came after the last cycle's wait). */
