@@ -36,7 +36,8 @@ def plant_specs() -> list[ParamSpec]:
                   "time: a warm-up of at-rest samples before sample 0; lockstep: sample 0 re-sent)",
                   "bool", read_only=True),
         ParamSpec("wait_for_subscribers", 1, "with wait_for_controller: the gap subscribers to wait "
-                  "for (2 = the controller and a recorder, so the bag has sample 0)", "int", lo=1,
+                  "for (2 = the controller and a recorder, so the bag has sample 0); with a scenario "
+                  "file as many events subscribers too", "int", lo=1,
                   hi=100, read_only=True),
         ParamSpec("scenario_file", "", "a scenario file (docs/scenario-files.md): its plant: values are "
                   "set at start, its plant events applied at their samples (the same sample as offline; "
