@@ -66,8 +66,7 @@ class PlantHotPath:
         self._record_lateness(k, stall or out.pub0_ns - dl)
         if self.trace is not None:
             self._trace_row(k, gap)
-        if self._late_max and k - self._late_post_k >= LATE_EVERY:
-            self._announce_late(k)
+        self._after_command(k)  # true_state went out above: only the late-command announcement
         return True
 
     def _sample_python(self, k: int, gap: float) -> bool:
@@ -131,7 +130,8 @@ class PlantHotPath:
             self._state_due = True
 
     def _after_command(self, k: int) -> None:
-        """Once per sample, after the command: true_state if due, a late command announced."""
+        """Once per sample, after the command: true_state if due (Python path and lockstep; the
+        native path sends it from C), a late command announced."""
         self._publish_state()
         if self._late_max and k - self._late_post_k >= LATE_EVERY:
             self._announce_late(k)

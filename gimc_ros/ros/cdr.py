@@ -248,12 +248,12 @@ class StatePacker:
             b += b"\x00" * 8
         self.buf = b
         self.size = len(b)
-        self._offs = self.offsets = tuple(offs)  #: byte offsets of position[0], velocity[0], effort[0]
+        self.offsets = tuple(offs)  #: byte offsets of position[0], velocity[0], effort[0]
         self._ps = _I32U32.pack_into
         self._pf = _F64.pack_into
 
     def pack(self, sec: int, nanosec: int, position: float, velocity: float, effort: float) -> bytearray:
-        b, (op, ov, oe) = self.buf, self._offs
+        b, (op, ov, oe) = self.buf, self.offsets
         self._ps(b, 4, sec, nanosec)
         self._pf(b, op, position)
         self._pf(b, ov, velocity)
