@@ -2,21 +2,21 @@
 
 Two paths with one timing model. ``hot_path: native`` (the real-time default):
 :class:`gimc_ros.ros.plant_native.PlantIO` sleeps, publishes and waits in one C call without the
-GIL; ``true_state`` goes out from C too, once the commands are queued. ``python`` (and lockstep):
-:class:`gimc_ros.ros.hotpath.HotReader`/``HotWriter`` and
-:class:`gimc_ros.sim.ticks.TickSchedule`. Either way the commands taken are queued in the
-simulator here at their arrival offsets, and the node integrates the next sample right after (the
-simulator's step in C on the native path: :class:`gimc_ros.ros.sim_native.NativeMaglev`).
+GIL, and queues each command in the C simulator
+(:class:`gimc_ros.ros.sim_native.NativeMaglev`) as it takes it, counting it in the shared
+:class:`~gimc_ros.ros.plant_native.Book` (plantio.c ``book_apply``); ``true_state`` goes out from
+C too. ``python`` (and lockstep): :class:`gimc_ros.ros.hotpath.HotReader`/``HotWriter`` and
+:class:`gimc_ros.sim.ticks.TickSchedule`, and :meth:`PlantHotPath._apply` does the same in
+Python, in the same Book. Either way the node integrates the next sample right after.
 """
 from __future__ import annotations
 
 import time
 
 from gimc_ros.ros.cdr import unpack_command
-from gimc_ros.ros.plant_native import STALLED
+from gimc_ros.ros.plant_native import RING, STALLED
 
 NS = 1_000_000_000
-RING = 4096  #: samples of history kept for answered flags and latency statistics
 LATE_EVERY = 10  #: late_command events: at most one per this many samples (the largest since the last)
 
 
@@ -39,10 +39,17 @@ class PlantHotPath:
             return
         self.get_logger().info("hot path: native (C, without the GIL)")
 
+    def _sync_book(self) -> None:
+        """At sample 0 and after a stall: the schedule's origins into the Book (book_apply and
+        _apply match stamps and arrivals against them)."""
+        b = self.book
+        b.t0_ns, b.t0_wall_ns, b.started = self.ticks.t0_ns, self._t0_wall, 1
+
     # ---------------------------------------------------------------- one real-time sample
     def _sample_native(self, k: int, gap: float) -> bool:
-        """Once per sample: sleep, publish sample k on t_k, wait for its command (one C call),
-        apply what came, then true_state if due (C). False if rclpy shut down under the call."""
+        """Once per sample: sleep, publish sample k on t_k, wait for its command and queue every
+        command taken (one C call), then true_state if due (C). False if rclpy shut down under
+        the call."""
         io, ticks, out, P = self.io, self.ticks, self.io.out, self.period_ns
         stall = 0  # how late the wake-up was, if it was a stall (then the lateness recorded)
         while True:
@@ -57,9 +64,8 @@ class PlantHotPath:
         if rc < 0:
             return False
         self._sent(k, out.pub0_ns, out.pub1_ns)
-        sec, nsec, cur, arr = io.cmds
-        for i in range(out.n):  # the commands before the bookkeeping: "apply" is arrival -> applied
-            self._apply(sec[i], nsec[i], cur[i], arr[i])
+        if self.probe:
+            self._probe_commands(k)
         if k % self._state_every == 0:  # the state at t_k: commands only queue, nothing is integrated yet
             sim = self.sim
             io.state(s, ns, sim.gap_m, sim.vel_m_s, sim.current_A)
@@ -91,6 +97,7 @@ class PlantHotPath:
     def _stalled(self, skip: int) -> None:
         """Rare: this process stalled; the schedule moved on by ``skip`` ns."""
         self._t0_wall += skip
+        self._sync_book()
         self.outbox.post("warning", f"plant stalled {self.ticks.over_ns * 1e-6:.1f} ms: schedule moved "
                          f"on by {skip * 1e-6:.0f} ms", {"kind": "stall", "t_s": self.sim.t_s,
                          "late_s": self.ticks.over_ns * 1e-9, "skipped_s": skip * 1e-9})
@@ -104,6 +111,22 @@ class PlantHotPath:
             self.late_ticks += 1
         if late > self.max_lateness_ns:
             self.max_lateness_ns, self.max_lateness_k = late, k
+
+    def _probe_commands(self, k: int) -> None:
+        """Once per sample with --stats-out (native path): the probes of the first answers C
+        took in the last cycle (their transport; for sample k's, publish -> taken and taken ->
+        queued)."""
+        out, probe = self.io.out, self.probe
+        first_j, arrival, applied = self.io.firsts
+        t0, P = self.ticks.t0_ns, self.period_ns
+        for i in range(out.n):
+            j = first_j[i]
+            if j >= 0:
+                now = arrival[i]
+                probe["lat"].put(j, now - (t0 + j * P))
+                if j == k:
+                    probe["rtt"].put(j, now - self._sent_ns)
+                    probe["apply"].put(j, applied[i] - now)
 
     def _sent(self, k: int, p0: int, p1: int) -> None:
         """Once per sample: sample k went out at ``p0`` (the call took until ``p1``)."""
@@ -133,7 +156,7 @@ class PlantHotPath:
         """Once per sample, after the command: true_state if due (Python path and lockstep; the
         native path sends it from C), a late command announced."""
         self._publish_state()
-        if self._late_max and k - self._late_post_k >= LATE_EVERY:
+        if self.book.late_max and k - self._late_post_k >= LATE_EVERY:
             self._announce_late(k)
 
     def _publish_state(self) -> None:
@@ -145,8 +168,8 @@ class PlantHotPath:
     def _announce_late(self, k: int) -> None:
         """Rare (at most every LATE_EVERY samples): a command came late (transport only, not the
         injected delay): the controller holds its evidence over the transient (issue 12)."""
-        late_s = self._late_max * 1e-9 * self._sim_per_wall
-        self._late_max = 0
+        late_s = self.book.late_max * 1e-9 * self._sim_per_wall
+        self.book.late_max = 0
         self._late_post_k = k
         self.outbox.post("info", None, {"kind": "late_command", "t_s": self.sim.t_s, "late_s": late_s})
 
@@ -171,45 +194,48 @@ class PlantHotPath:
             b = take()
 
     def _apply(self, sec: int, nsec: int, current: float, now: int) -> None:
-        """Once per command: queue it in the simulator at its arrival offset ``now`` within the
-        sample (lockstep: at lockstep_latency_s)."""
-        if not self._started or current != current:  # before sample 0 (a warm-up answer), or no effort (NaN)
-            self._warm_answers += current == current
+        """Once per command (Python path and lockstep; the native path runs the same rules in C,
+        plantio.c book_apply): queue it in the simulator at its arrival offset ``now`` within the
+        sample (lockstep: at lockstep_latency_s), and count it in the Book."""
+        b = self.book
+        if not b.started or current != current:  # before sample 0 (a warm-up answer), or no effort (NaN)
+            b.warm_answers += current == current
             return
-        self.commands += 1
-        P = self.period_ns
-        t0 = self.ticks.t0_ns
-        j = (sec * NS + nsec - self._t0_wall + P // 2) // P
-        k = self._k
+        b.commands += 1
+        P = b.period_ns
+        t0 = b.t0_ns
+        j = (sec * NS + nsec - b.t0_wall_ns + P // 2) // P
+        k = b.k
         if j < 0:  # a late answer to the warm-up: never applied
             return
         if not (0 <= k - j < RING):
             # answers no recent sample (e.g. the controller's coil-off on a lost peer): in real
             # time the coil driver applies it like any command; lockstep ignores it
-            self.unmatched += 1
+            b.unmatched += 1
             if not self.lockstep:
-                lat = (now - (t0 + self.sim.sample * P)) * 1e-9 * self._sim_per_wall
+                lat = (now - (t0 + self.sim.sample * P)) * 1e-9 * b.sim_per_wall
                 self.sim.command(current, lat if lat > 0.0 else 0.0)
             return
-        first = not self._flags[j % RING]
+        first = not b.flags[j % RING]
         if self.lockstep:
             if j != k or not first:
-                self.unmatched += 1  # an answer that came after its timeout: ignored
+                b.unmatched += 1  # an answer that came after its timeout: ignored
                 return
             self.sim.command(current, self.lockstep_latency_s)
         else:
-            lat = (now - (t0 + self.sim.sample * P)) * 1e-9 * self._sim_per_wall
+            lat = (now - (t0 + self.sim.sample * P)) * 1e-9 * b.sim_per_wall
             self.sim.command(current, lat if lat > 0.0 else 0.0)
             transport = now - (t0 + j * P)
             self._lat.put(transport)
-            if transport > self._late_ns and first:
-                self.late_commands += 1
-                self._late_max = max(self._late_max, transport)
+            if transport > b.late_ns and first:
+                b.late_commands += 1
+                if transport > b.late_max:
+                    b.late_max = transport
             if first and self.probe:
                 self.probe["lat"].put(j, transport)
                 if j == k:
                     self.probe["rtt"].put(j, now - self._sent_ns)
                     self.probe["apply"].put(j, time.monotonic_ns() - now)
         if first:
-            self._flags[j % RING] = 1
-            self.answered += 1
+            b.flags[j % RING] = 1
+            b.answered += 1

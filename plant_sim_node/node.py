@@ -38,6 +38,7 @@ from gimc_ros.ros.diagnostics import Ring
 from gimc_ros.ros.hotpath import HotReader, HotWriter
 from gimc_ros.ros.outbox import Outbox
 from gimc_ros.ros.params import ValidatedNode
+from gimc_ros.ros.plant_native import Book, BookRing
 from gimc_ros.ros.process import (
     RunProbe,
     has_guard_conditions,
@@ -51,7 +52,7 @@ from gimc_ros.ros.process import (
 from gimc_ros.ros.qos import DIAG_QOS, EVENTS_QOS, LOOP_READER_QOS, SENSOR_QOS
 from gimc_ros.ros.specs import plant_specs
 from gimc_ros.sim.realtime import tune_thread_for_latency
-from gimc_ros.sim.simulator import MaglevSimulator, SimConfig
+from gimc_ros.sim.simulator import SUBSTEPS, MaglevSimulator, SimConfig
 from gimc_ros.sim.ticks import TickSchedule
 from gimc_ros.sim.trace import PLANT_COLUMNS, SampleTrace
 
@@ -114,15 +115,20 @@ class PlantSimNode(PlantHotPath, PlantStartup, PlantScenario, PlantStatus, Valid
 
     def _make_sim(self, config: SimConfig) -> MaglevSimulator:
         """The simulator: its step in C (:class:`gimc_ros.ros.sim_native.NativeMaglev`, checked
-        bit-identical at load) when the native real-time I/O loaded (:meth:`_init_io`), else
-        Python; a WARN with the reason if the C cannot be built."""
+        bit-identical at load) when the native real-time I/O loaded (:meth:`_init_io`), which
+        then queues the commands in it (the Book attached); else Python, and a WARN with the
+        reason if the C cannot be built (then the Python hot path too)."""
         if self.io is not None:
             try:
                 from gimc_ros.ros.sim_native import NativeMaglev
 
-                return NativeMaglev(config)
+                sim = NativeMaglev(config)
+                self.io.attach_book(self.book, sim)
+                return sim
             except Exception as e:  # noqa: BLE001 - NativeUnavailable, or a build error: say why, run Python
-                self.get_logger().warning(f"native simulator step unavailable, the Python one runs instead: {e}")
+                self.get_logger().warning(f"native simulator step unavailable, the Python path runs instead: {e}")
+                self.io.close()
+                self.io = None
         return MaglevSimulator(config)
 
     def _init_probes(self, probe: bool) -> None:
@@ -135,30 +141,26 @@ class PlantSimNode(PlantHotPath, PlantStartup, PlantScenario, PlantStatus, Valid
 
     def _init_counters(self) -> None:
         self.published = 0
-        self.commands = 0
-        self.answered = 0  # distinct samples answered by a command echoing their stamp
-        self.unmatched = 0  # commands whose stamp matches no recent sample
+        #: commands, answered (distinct samples answered by a command echoing their stamp),
+        #: unmatched (stamps of no recent sample), warm-up answers, late commands, the answered
+        #: flags and the transport ring: counted in C on the native path, by _apply otherwise
+        self.book = b = Book(k=-1, period_ns=self.period_ns, substeps=SUBSTEPS, sim_per_wall=self._sim_per_wall,
+                             late_ns=int(LATE_COMMAND_S / TS_S * self.period_ns))
+        self._flags = b.flags  # a view of the Book's
+        self._lat = BookRing(b)  # command transport latency (arrival - t_k), ns
         self.timeouts = 0
         self.late_ticks = 0  # realtime: ticks that woke more than Ts/2 after their deadline
         self.max_lateness_ns = 0
         self.max_lateness_k = -1
-        self._flags = bytearray(RING)
-        self._lat = Ring(RING)  # command transport latency (arrival - t_k), ns
         self._late = Ring(RING)  # realtime: wake-up lateness of each tick, ns
-        self._k = -1  # index of the last published sample
         self._t0_wall = 0
         self._wall_minus_mono = 0
         self._ev_i = 0
-        self._started = False
-        self._warm_answers = 0  # answers before sample 0 (real-time warm-up)
         self.warmup_published = 0  # gap messages of the warm-up (before sample 0)
         self.warmup_skipped = 0  # slots between the warm-up and sample 0 (a late warm-up)
         self._state_due = False
         self._state_every = self.v["true_state_every"]
         self._sent_ns = 0
-        self.late_commands = 0  # answers whose transport exceeded LATE_COMMAND_S (real time)
-        self._late_ns = int(LATE_COMMAND_S / TS_S * self.period_ns)
-        self._late_max = 0  # the latest late transport not yet announced, ns
         self._late_post_k = -LATE_EVERY
 
     # ---------------------------------------------------------------- executor side
@@ -214,7 +216,7 @@ class PlantSimNode(PlantHotPath, PlantStartup, PlantScenario, PlantStatus, Valid
         if self.lockstep:
             time.sleep(START_LEAD_S)
         self.ticks.start(t0)
-        self._started = True
+        self._sync_book()  # started: commands count from here
         one = self._sample_lockstep if self.lockstep else self._sample_native if self.io else self._sample_python
         k, gap = 0, self._sample(0)
         while not self._stop.is_set() and one(k, gap):
@@ -263,7 +265,7 @@ class PlantSimNode(PlantHotPath, PlantStartup, PlantScenario, PlantStatus, Valid
                              {"kind": "reset", "t_s": sim.t_s, "gap_m": sim.gap_m})
         gap = sim.measure()
         self._flags[k % RING] = 0
-        self._k = k
+        self.book.k = k
         if len(sim.events) > self._ev_i:
             for e in sim.events[self._ev_i:]:
                 self.outbox.post("warning", f"event {e.kind} at t_sim = {e.t_s:.4f} s, gap {e.gap_m:.6f} m",

@@ -55,7 +55,7 @@ class PlantStartup:
         sleeper = DeadlineSleeper()
         rest = self.sim.gap_m
         t_log = time.monotonic()
-        while not self._warm_answers and not self._stop.is_set():
+        while not self.book.warm_answers and not self._stop.is_set():
             dl = ticks.deadline_ns()
             sleeper.sleep_until_ns(dl)
             s, ns = divmod(dl + self._wall_minus_mono, NS)

@@ -13,7 +13,7 @@ class PlantStatus:
 
     def probes(self) -> dict:
         """The whole run's probes, for ``--stats-out`` (gimc bench)."""
-        n = self._k + 1
+        n = self.book.k + 1
         out = {"published": self.published, "warmup_published": self.warmup_published,
                "warmup_skipped": self.warmup_skipped,
                "scheduled": n, "stall_skipped_samples": self.ticks.skipped_ns // self.period_ns,
@@ -29,9 +29,10 @@ class PlantStatus:
     def stats(self) -> dict:
         """Snapshot for /diagnostics (executor thread; copies, never blocks the loop)."""
         sim = self.sim
-        d = {"published": self.published, "commands": self.commands, "answered": self.answered,
-             "unmatched": self.unmatched, "timeouts": self.timeouts, "late_ticks": self.late_ticks,
-             "late_commands": self.late_commands,
+        b = self.book
+        d = {"published": self.published, "commands": b.commands, "answered": b.answered,
+             "unmatched": b.unmatched, "timeouts": self.timeouts, "late_ticks": self.late_ticks,
+             "late_commands": b.late_commands,
              "stall_skips": self.ticks.skips, "stall_skipped_ms": self.ticks.skipped_ns * 1e-6,
              "max_tick_lateness_us": self.max_lateness_ns * 1e-3, "max_tick_lateness_sample": self.max_lateness_k,
              "t_sim_s": sim.t_s, "gap_m": sim.gap_m, "contact": sim.contact or "none",

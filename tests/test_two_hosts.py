@@ -75,7 +75,7 @@ def test_loop_across_two_hosts_and_link_cut(two_hosts, tmp_path, ros_domain):
     ctl = _start(two_hosts["B"], "controller_node", ["--stats-out", str(tmp_path / "ctl.json")],
                  tmp_path / "controller.log", ros_domain)
     plant = _start(two_hosts["A"], "plant_sim_node",
-                   ["--stats-out", str(tmp_path / "plant.json"), "--duration", "5"],
+                   ["--stats-out", str(tmp_path / "plant.json"), "--duration", "8"],
                    tmp_path / "plant.log", ros_domain)
     try:
         # wait for sample 0 (the plant holds it until the controller is matched across the link)
@@ -86,7 +86,7 @@ def test_loop_across_two_hosts_and_link_cut(two_hosts, tmp_path, ros_domain):
             time.sleep(0.05)
         time.sleep(3.0)
         _ip("link", "set", "va", "down", ns=two_hosts["A"][0])  # cut the link
-        t_cut = time.monotonic()
+        t_cut, t_cut_wall_ns = time.monotonic(), time.time_ns()
         end = time.monotonic() + 10
         while "lost peer" not in (tmp_path / "controller.log").read_text():
             assert time.monotonic() < end, (tmp_path / "controller.log").read_text()[-2000:]
@@ -100,10 +100,15 @@ def test_loop_across_two_hosts_and_link_cut(two_hosts, tmp_path, ros_domain):
         ctl.wait(15)
     p = json.loads((tmp_path / "plant.json").read_text())
     lat = np.array(p["latency_ns"], dtype=float)
-    before = lat[500:2500]  # 0.5 .. 2.5 s: well before the cut at ~3 s
+    # the cut's sample from the plant's own schedule (its wall-clock slots, stall skips included),
+    # not from the 3 s slept: in one full-suite run the cut fell before sample 2500, inside the
+    # fixed window this test once used
+    k_cut = int(np.searchsorted(p["slot"], (t_cut_wall_ns - p["stamp0_ns"]) // p["period_ns"]))
+    before, after = lat[500:k_cut - 300], lat[k_cut + 300:]
+    assert len(before) >= 1000 and len(after) >= 1000, (k_cut, len(lat))
     assert np.mean(np.isfinite(before)) > 0.99, f"answered {np.mean(np.isfinite(before)):.3f} before the cut"
     assert np.nanpercentile(before, 50) < 1.5e6  # commands come back across the link within the sample
-    assert np.mean(np.isfinite(lat[-1000:])) < 0.01  # after the cut: nothing answers
+    assert np.mean(np.isfinite(after)) < 0.01  # after the cut: nothing answers
     assert p["contact"] in ("touch", "drop")  # without commands the ball leaves X
     assert detect_s < 2.0
     print(f"across the veth: latency p50 {np.nanpercentile(before, 50) / 1e3:.0f} us; "

@@ -2,9 +2,10 @@
 
 :class:`PlantIO` wraps rclpy's own gap publisher and command subscription (their rcl pointers);
 :meth:`PlantIO.cycle` sleeps to the tick, publishes the gap on t_k and waits for the command in
-one foreign call (GIL released), and leaves what it took in :attr:`PlantIO.out`;
-:meth:`PlantIO.state` publishes ``true_state`` from C once the commands are queued. The simulator
-(its step: :mod:`gimc_ros.ros.sim_native`) and everything else of the plant are driven from
+one foreign call (GIL released); each command taken is queued in the C simulator and counted in
+the :class:`Book` there (:meth:`PlantIO.attach_book`), and listed in :attr:`PlantIO.out` for the
+probes. :meth:`PlantIO.state` publishes ``true_state`` from C. The simulator's step
+(:mod:`gimc_ros.ros.sim_native`) and everything else of the plant are driven from
 ``plant_sim_node``.
 """
 from __future__ import annotations
@@ -12,10 +13,12 @@ from __future__ import annotations
 import ctypes
 from pathlib import Path
 
+from .diagnostics import Ring
 from .native import NativeUnavailable, build_and_load, declare
 
 SOURCE = Path(__file__).with_name("plantio.c")
 MAX_CMDS = 32  #: plantio.c MAX_CMDS
+RING = 4096  #: plantio.c RING: samples of history kept for answered flags and latency statistics
 STALLED = 1  #: pio_cycle: woke later than stall_ns after the deadline, nothing published
 
 
@@ -25,7 +28,39 @@ class Out(ctypes.Structure):
     _fields_ = [("woke_ns", ctypes.c_int64), ("pub0_ns", ctypes.c_int64), ("pub1_ns", ctypes.c_int64),
                 ("n", ctypes.c_int64), ("got", ctypes.c_int64), ("dropped", ctypes.c_int64),
                 ("sec", ctypes.c_int64 * MAX_CMDS), ("nsec", ctypes.c_int64 * MAX_CMDS),
-                ("arrival_ns", ctypes.c_int64 * MAX_CMDS), ("current", ctypes.c_double * MAX_CMDS)]
+                ("arrival_ns", ctypes.c_int64 * MAX_CMDS), ("current", ctypes.c_double * MAX_CMDS),
+                ("first_j", ctypes.c_int64 * MAX_CMDS), ("applied_ns", ctypes.c_int64 * MAX_CMDS)]
+
+
+class Book(ctypes.Structure):
+    """plantio.c pio_book_t: the plant's command bookkeeping, written by C on the native path
+    (book_apply) and by :meth:`plant_sim_node.hotpath.PlantHotPath._apply` on the Python path;
+    ``t0_ns``/``t0_wall_ns`` mirror the schedule's (set at sample 0 and on a stall)."""
+
+    _fields_ = [(n, ctypes.c_int64) for n in ("started", "k", "t0_ns", "t0_wall_ns", "period_ns", "late_ns", "substeps")] \
+        + [("sim_per_wall", ctypes.c_double)] \
+        + [(n, ctypes.c_int64) for n in ("commands", "answered", "unmatched", "warm_answers", "late_commands",
+                                         "late_max", "lat_n")] \
+        + [("lat", ctypes.c_int64 * RING), ("flags", ctypes.c_uint8 * RING),
+           ("sim", ctypes.c_void_p), ("command", ctypes.c_void_p), ("substep", ctypes.c_void_p)]
+
+
+class BookRing(Ring):
+    """:class:`~gimc_ros.ros.diagnostics.Ring` over :attr:`Book.lat` (its count ``lat_n``).
+    The executor's copy may see one slot that C writes meanwhile (statistics only)."""
+
+    def __init__(self, book: Book):
+        self.size, self._a, self._book, self._seen = RING, book.lat, book, 0
+
+    @property
+    def n(self) -> int:
+        return self._book.lat_n
+
+    def put(self, value: int) -> None:
+        """Once per command (Python path)."""
+        b = self._book
+        self._a[b.lat_n % RING] = value
+        b.lat_n += 1
 
 
 _LIB = None
@@ -45,7 +80,9 @@ def load() -> ctypes.CDLL:
                "pio_cycle": ([vp, i64, i64, i64, ctypes.c_int32, ctypes.c_uint32, ctypes.c_float, i64], ctypes.c_int),
                "pio_state": ([vp, ctypes.c_int32, ctypes.c_uint32, ctypes.c_double, ctypes.c_double, ctypes.c_double],
                              ctypes.c_int),
-               "pio_take": ([vp], ctypes.c_int), "pio_effort0": ([ctypes.c_char_p, i64], ctypes.c_double)}
+               "pio_take": ([vp], ctypes.c_int), "pio_effort0": ([ctypes.c_char_p, i64], ctypes.c_double),
+               "pio_attach_book": ([vp, ctypes.POINTER(Book)], None),
+               "book_apply": ([ctypes.POINTER(Book), ctypes.c_int32, ctypes.c_uint32, ctypes.c_double, i64], i64)}
         declare(lib, sig)
         _LIB = lib
     return _LIB
@@ -76,8 +113,15 @@ class PlantIO:
         self._cycle = self.lib.pio_cycle
         self._take = self.lib.pio_take
         self._state = self.lib.pio_state
-        #: views of out's command arrays, bound once (a field access builds a new ctypes object)
-        self.cmds = (self.out.sec, self.out.nsec, self.out.current, self.out.arrival_ns)
+        #: views of out's arrays for the probes, bound once (a field access builds a new ctypes object)
+        self.firsts = (self.out.first_j, self.out.arrival_ns, self.out.applied_ns)
+
+    def attach_book(self, book: Book, sim) -> None:
+        """From now on each command taken is queued in ``sim`` (a
+        :class:`~gimc_ros.ros.sim_native.NativeMaglev`) and counted in ``book``, in C."""
+        bind_book(book, sim)
+        self._book = book  # kept alive as long as C holds its address
+        self.lib.pio_attach_book(self.h, ctypes.byref(book))
 
     def cycle(self, wake_ns: int, deadline_ns: int, stall_ns: int, sec: int, nsec: int, gap_m: float,
               until_ns: int) -> int:
@@ -95,6 +139,22 @@ class PlantIO:
         return self._take(self.h)
 
     def close(self) -> None:
+        """Frees the C side; never while a cycle runs (the loop thread has stopped)."""
         if self.h:
             self.lib.pio_free(self.h)
             self.h = None
+
+
+def bind_book(book: Book, sim) -> None:
+    """Point ``book`` at the C state and command function of ``sim`` (a NativeMaglev)."""
+    from .sim_native import _State
+
+    book.sim = ctypes.addressof(sim._s)
+    book.command = ctypes.cast(sim._lib.ms_command, ctypes.c_void_p).value
+    book.substep = ctypes.addressof(sim._s) + _State.substep.offset
+
+
+def apply_in_c(book: Book, sec: int, nsec: int, current: float, now_ns: int) -> int:
+    """plantio.c book_apply on one command (tests/test_plant_book.py against the Python rules):
+    the sample it first answers, or -1."""
+    return load().book_apply(ctypes.byref(book), sec, nsec, current, now_ns)

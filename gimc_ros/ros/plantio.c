@@ -4,13 +4,18 @@
  * last microseconds to the deadline t_k, patch the stamp and the gap into the serialised
  * sensor_msgs/Range template (gimc_ros/ros/cdr.py RangePacker), publish it, then wait on the
  * command subscription (an rcl wait set of its own) until the command echoing t_k arrives or
- * ``until_ns``, taking every command meanwhile: stamp, effort[0] and the arrival instant go to
- * the caller's pio_out_t. pio_state() publishes the monitoring stream true_state (a serialised
- * sensor_msgs/JointState template, gimc_ros/ros/cdr.py StatePacker: stamp and three values
- * patched); the caller calls it once the commands are queued, so that it never delays them. The simulator is not here (plant_sim_node.node; its step is simstep.c):
- * the caller queues what was taken and integrates the sample after the call. A wake-up later than ``stall_ns`` after the
- * deadline returns PIO_STALLED before anything is published: the caller moves its schedule on
- * and calls again with the new deadline and stamp.
+ * ``until_ns``, taking every command meanwhile. Each command taken goes through the book
+ * (pio_attach_book): queued in the C simulator (simstep.c ms_command) at its arrival offset and
+ * counted there, by book_apply, the rules of plant_sim_node/hotpath.py PlantHotPath._apply
+ * (tests/test_plant_book.py holds the two equal); its stamp, effort[0], arrival and the sample
+ * it first answers also go to the caller's pio_out_t (for the probes). The caller integrates
+ * the sample after the call. A wake-up later than ``stall_ns`` after the deadline returns
+ * PIO_STALLED before anything is published: the caller moves its schedule on and calls again
+ * with the new deadline and stamp.
+ *
+ * pio_state() publishes the monitoring stream true_state (a serialised sensor_msgs/JointState
+ * template, gimc_ros/ros/cdr.py StatePacker: stamp and three values patched); the caller calls
+ * it after pio_cycle, so that it never delays a command.
  *
  * Endpoints are rclpy's own (their rcl pointers); nothing here allocates after pio_attach,
  * logs or blocks but in the sleep and the wait. */
@@ -27,6 +32,7 @@
 
 #define NS 1000000000LL
 #define MAX_CMDS 32
+#define RING 4096 /* plant_native.py RING */
 #define JS_SIZE 60
 #define JS_OFF_EFFORT 52
 enum { PIO_OK = 0, PIO_STALLED = 1, PIO_STOPPED = -3 };
@@ -36,10 +42,26 @@ typedef struct {
   int64_t woke_ns, pub0_ns, pub1_ns;  /* wake-up, publish call start and end (monotonic) */
   int64_t n;                          /* commands taken */
   int64_t got;                        /* 1 if the command echoing the stamp was among them */
-  int64_t dropped;                    /* commands beyond MAX_CMDS in one call, and runts (a count) */
+  int64_t dropped;                    /* runts, and commands beyond MAX_CMDS in one call (not in the arrays) */
   int64_t sec[MAX_CMDS], nsec[MAX_CMDS], arrival_ns[MAX_CMDS];
   double current[MAX_CMDS];           /* effort[0]; NaN: no effort */
+  int64_t first_j[MAX_CMDS];          /* with a book: the sample this first answer is to, else -1 */
+  int64_t applied_ns[MAX_CMDS];       /* with a book: when it was queued (monotonic) */
 } pio_out_t;
+
+/* The plant's command bookkeeping (a ctypes Structure: plant_native.Book; the Python path keeps
+ * its counts in the same structure). */
+typedef struct {
+  int64_t started, k, t0_ns, t0_wall_ns, period_ns, late_ns, substeps;  /* set by the caller */
+  double sim_per_wall;                /* simulated time per wall-clock time */
+  int64_t commands, answered, unmatched, warm_answers, late_commands, late_max;
+  int64_t lat_n;                      /* transports ever written to lat */
+  int64_t lat[RING];                  /* command transport latency (arrival - t_j), ns */
+  uint8_t flags[RING];                /* sample j answered */
+  void *sim;                          /* the simulator's state (simstep.c ms_t) */
+  void (*command)(void *, double, double);  /* simstep.c ms_command */
+  const int64_t *substep;             /* &ms_t.substep */
+} pio_book_t;
 
 typedef struct {
   rcl_context_t *ctx; rcl_subscription_t *sub; rcl_publisher_t *pub;
@@ -49,6 +71,7 @@ typedef struct {
   rcl_publisher_t *pub_state; rcl_serialized_message_t m_state;  /* true_state (pio_attach_state) */
   uint8_t state[256]; size_t off_state[3];
   pio_out_t *out;
+  pio_book_t *book;                   /* NULL: the caller queues what was taken */
 } pio_t;
 
 static int64_t mono_ns(void) { struct timespec t; clock_gettime(CLOCK_MONOTONIC, &t); return t.tv_sec * NS + t.tv_nsec; }
@@ -87,7 +110,41 @@ static double effort0(const uint8_t *b, size_t len) {
   return e;
 }
 
-/* Take every waiting command into out; 1 if one echoes want_ns. */
+static int64_t floor_div(int64_t a, int64_t b) { return a >= 0 ? a / b : -((-a + b - 1) / b); }
+
+/* Once per command: PlantHotPath._apply's real-time branch, rule for rule (the same integer and
+ * floating-point operations in the same order). Returns the sample j this is the first answer
+ * to, else -1 (a warm-up or late warm-up answer, NaN, unmatched, or a repeat). */
+int64_t book_apply(pio_book_t *b, int32_t sec, uint32_t nsec, double current, int64_t now) {
+  if (!b->started || current != current) {  /* before sample 0 (a warm-up answer), or no effort */
+    b->warm_answers += current == current;
+    return -1;
+  }
+  b->commands++;
+  const int64_t P = b->period_ns;
+  int64_t j = floor_div((int64_t)sec * NS + nsec - b->t0_wall_ns + P / 2, P);
+  if (j < 0) return -1;  /* a late answer to the warm-up: never applied */
+  double lat = (double)(now - (b->t0_ns + *b->substep / b->substeps * P)) * 1e-9 * b->sim_per_wall;
+  b->command(b->sim, current, lat > 0.0 ? lat : 0.0);
+  if (!(b->k - j >= 0 && b->k - j < RING)) {  /* answers no recent sample: applied like any command */
+    b->unmatched++;
+    return -1;
+  }
+  int first = !b->flags[j % RING];
+  int64_t transport = now - (b->t0_ns + j * P);
+  b->lat[b->lat_n % RING] = transport;
+  b->lat_n++;
+  if (!first) return -1;
+  if (transport > b->late_ns) {
+    b->late_commands++;
+    if (transport > b->late_max) b->late_max = transport;
+  }
+  b->flags[j % RING] = 1;
+  b->answered++;
+  return j;
+}
+
+/* Take every waiting command into out (and through the book, if attached); 1 if one echoes want_ns. */
 static int take_all(pio_t *h, int64_t want_ns) {
   pio_out_t *o = h->out;
   int got = 0;
@@ -96,12 +153,16 @@ static int take_all(pio_t *h, int64_t want_ns) {
     if (rcl_take_serialized_message(h->sub, &h->rx, &info, NULL) != RCL_RET_OK) { rcutils_reset_error(); break; }
     int64_t now = mono_ns();
     const uint8_t *b = h->rx.buffer; size_t len = h->rx.buffer_length;
-    if (len < 12 || o->n >= MAX_CMDS) { o->dropped++; continue; }  /* a runt, or a flood */
+    if (len < 12) { o->dropped++; continue; }  /* a runt */
     int32_t sec; uint32_t nsec;
     memcpy(&sec, b + 4, 4); memcpy(&nsec, b + 8, 4);
-    int64_t i = o->n++;
-    o->sec[i] = sec; o->nsec[i] = nsec; o->arrival_ns[i] = now; o->current[i] = effort0(b, len);
+    double e = effort0(b, len);
     if ((int64_t)sec * NS + nsec == want_ns) got = 1;
+    int64_t j = h->book ? book_apply(h->book, sec, nsec, e, now) : -1;
+    if (o->n >= MAX_CMDS) { o->dropped++; continue; }  /* a flood: applied (with a book), not listed */
+    int64_t i = o->n++;
+    o->sec[i] = sec; o->nsec[i] = nsec; o->arrival_ns[i] = now; o->current[i] = e;
+    o->first_j[i] = j; o->applied_ns[i] = h->book ? mono_ns() : 0;
   }
   return got;
 }
@@ -164,6 +225,9 @@ int pio_attach_state(pio_t *h, void *pub, const uint8_t *tmpl, int len, int off_
   h->pub_state = pub;
   return 0;
 }
+
+/* The bookkeeping: from now on every command taken is queued in book->sim and counted. */
+void pio_attach_book(pio_t *h, pio_book_t *book) { h->book = book; }
 
 /* Once per sample (real time): sleep to wake_ns; PIO_STALLED if that was more than stall_ns
  * after deadline_ns; else spin to deadline_ns, publish (stamp sec/nsec, range gap_m), and wait

@@ -31,7 +31,7 @@ class _State(ctypes.Structure):
 
     _fields_ = [("gap_m", _d), ("vel_m_s", _d), ("current_A", _d),
                 ("substep", _i64), ("contact", _i64), ("saturated", _i64),
-                ("h", _d), ("x0", _d), ("lo", _d), ("hi", _d), ("cmin", _d), ("cmax", _d), ("g", _d),
+                ("h", _d), ("x0", _d), ("lo", _d), ("hi", _d), ("cmin", _d), ("cmax", _d), ("g", _d), ("delay_s", _d),
                 ("q_head", _i64), ("q_n", _i64), ("n_events", _i64), ("lost_events", _i64),
                 ("ev_kind", _i64 * MAX_EVENTS), ("ev_substep", _i64 * MAX_EVENTS), ("ev_gap", _d * MAX_EVENTS),
                 ("q_at", _i64 * QUEUE_LEN), ("q_val", _d * QUEUE_LEN)]
@@ -52,6 +52,7 @@ class NativeMaglev(MaglevSimulator):
     gap_m = _field("gap_m")
     vel_m_s = _field("vel_m_s")
     current_A = _field("current_A")
+    delay_s = _field("delay_s")
     substep = _field("substep")
     saturated_commands = _field("saturated")
     contact = property(lambda self: CONTACT[self._s.contact],
@@ -82,7 +83,7 @@ class NativeMaglev(MaglevSimulator):
 
     def command(self, current_A: float, latency_s: float = 0.0) -> None:
         """Once per command: queue it in C (see :meth:`MaglevSimulator.command`)."""
-        self._cmd(self._ps, current_A, latency_s, self.delay_s)
+        self._cmd(self._ps, current_A, latency_s)
 
     def _drain_events(self) -> None:
         """Rare (a contact began or ended): the C events into :attr:`events`."""
@@ -102,7 +103,7 @@ def load() -> ctypes.CDLL:
     if _LIB is None:
         lib = build_and_load(SOURCE, ctypes.PyDLL)  # ~1 us calls: keep the GIL, no hand-off point mid-sample
         vp = ctypes.POINTER(_State)
-        declare(lib, {"ms_advance": ([vp, _i64, _d, _d], None), "ms_command": ([vp, _d, _d, _d], None),
+        declare(lib, {"ms_advance": ([vp, _i64, _d, _d], None), "ms_command": ([vp, _d, _d], None),
                       "ms_size": ([], _i64)})
         if lib.ms_size() != ctypes.sizeof(_State):
             raise NativeUnavailable(f"simstep.c ms_t is {lib.ms_size()} bytes, the ctypes mirror {ctypes.sizeof(_State)}")

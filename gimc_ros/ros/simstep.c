@@ -17,6 +17,7 @@ typedef struct {
   double gap_m, vel_m_s, current_A;
   int64_t substep, contact, saturated;
   double h, x0, lo, hi, cmin, cmax, g;               /* constants, set once */
+  double delay_s;                                    /* the injected delay (a fault: set at run time) */
   int64_t q_head, q_n;
   int64_t n_events, lost_events;
   int64_t ev_kind[MAX_EVENTS], ev_substep[MAX_EVENTS];
@@ -88,9 +89,10 @@ void ms_advance(ms_t *s, int64_t n, double k_m, double g0) {
   }
 }
 
-/* Once per command: MaglevSimulator.command (delay_s: the simulator's present delay) */
-void ms_command(ms_t *s, double current, double latency_s, double delay_s) {
-  int64_t at = s->substep + (int64_t)nearbyint((latency_s + delay_s) / s->h);
+/* Once per command: MaglevSimulator.command (also called from plantio.c, through a pointer, as
+ * each command is taken) */
+void ms_command(ms_t *s, double current, double latency_s) {
+  int64_t at = s->substep + (int64_t)nearbyint((latency_s + s->delay_s) / s->h);
   while (s->q_n && s->q_at[(s->q_head + s->q_n - 1) % QUEUE_LEN] >= at) s->q_n--;
   if (s->q_n == QUEUE_LEN) { s->q_head = (s->q_head + 1) % QUEUE_LEN; s->q_n--; }
   int64_t j = (s->q_head + s->q_n) % QUEUE_LEN;
