@@ -39,7 +39,7 @@ class PlantStatus:
              "saturated_commands": sim.saturated_commands, "timing": self.timing, "mass_kg": sim.mass_kg,
              "delay_s": sim.delay_s, "hot_path": "native" if self.io else "python",
              "simulator": "python" if type(sim) is MaglevSimulator else "native",
-             "wake_lead_us": self.ticks.lead_ns * 1e-3}
+             "wake_lead_us": self.ticks.lead_ns * 1e-3, "wake_spin_us": self.ticks.spin_ns * 1e-3}
         late = percentiles_us(self._late.latest(1000))
         lat = percentiles_us(self._lat.since_last())
         d.update({"tick_lateness_p50_us": late["p50"], "tick_lateness_p99_us": late["p99"],

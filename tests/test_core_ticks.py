@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from gimc_ros.ros.recording import Bag, completeness
-from gimc_ros.sim.ticks import LEAD_MAX_NS, LEAD_MIN_NS, TickSchedule
+from gimc_ros.sim.ticks import LEAD_MAX_NS, LEAD_MIN_NS, SPIN_BUDGET, TickSchedule
 
 P = 1_000_000
 
@@ -88,6 +88,26 @@ def test_the_lead_settles_where_about_5_percent_of_wake_ups_are_late():
     assert 0.02 < share < 0.10, share
     assert 45_000 < ts.lead_ns < 80_000, ts.lead_ns  # from 150 us down to about the p95
     assert all(skip == 0 for _, _, skip, _ in out)
+
+
+def test_on_a_noisy_host_the_busy_wait_keeps_to_its_budget():
+    # the sleep wakes 30 us late, but one in eight wake-ups 0-2 ms late (a noisy VM): the p95 is
+    # far over the cap, and tracking it alone spun about 270 us a sample (27 % of a core)
+    rng = np.random.default_rng(4)
+    late = 30_000 + np.where(rng.random(40_000) < 0.125, rng.uniform(0, 2_000_000, 40_000), 0)
+    clock = JitterClock(late)
+    ts = TickSchedule(P, clock=clock.now, sleep_until_ns=clock.sleep_until)
+    ts.start(10 * P)
+    spins = []
+    for _ in range(20_000):
+        ts.wake()
+        spins.append(max(0, -ts.over_ns))  # the wait from the wake-up to the deadline
+        ts.spin_to_deadline()
+        ts.advance()
+    mean_spin = np.mean(spins[5_000:])
+    assert mean_spin < 1.3 * SPIN_BUDGET * P, mean_spin  # the old rule: ~270 us
+    assert ts.lead_ns > 40_000, ts.lead_ns  # still ahead of the usual 30 us: not collapsed to the floor
+    assert np.mean(np.array(spins[5_000:]) > 0) > 0.5  # most samples still published on t_k
 
 
 def test_the_lead_stays_within_its_bounds_and_a_stall_does_not_move_it():

@@ -6,7 +6,10 @@ schedule cannot drift). :meth:`TickSchedule.wake` sleeps to ``lead_ns`` before t
 :meth:`TickSchedule.spin_to_deadline` busy-waits the rest, so the sample is published on t_k
 sharp. The lead adapts (:meth:`TickSchedule.woke`): it tracks the 95th percentile of how late
 the sleeps wake, so the busy-wait is as short as the host allows (it was a fixed 150 us: about
-10 % of a core at 1 kHz). If the process itself stalled (woke more than ``stall_ns`` late: the
+10 % of a core at 1 kHz), within a budget: on a noisy host the p95 ran to the 300 us cap and the
+plant busy-waited about 30 % of a core, so while the mean busy-wait is over SPIN_BUDGET of the
+period the lead only comes down (the samples are then published up to the sleep's lateness after
+t_k, as a plain sleep would). If the process itself stalled (woke more than ``stall_ns`` late: the
 host, not the plant), the missed ticks are not replayed in a burst the controller could not
 follow: the schedule moves on by whole periods and the skip is counted.
 """
@@ -30,6 +33,9 @@ LEAD_MAX_NS = 300_000
 #: deadline, down by LEAD_DOWN_NS otherwise: the lead settles where 5 % of wake-ups are late
 LEAD_DOWN_NS = 100
 LEAD_UP_NS = 1_900
+#: the busy-wait's mean (over about 64 samples) may use this share of the period: 3 %, 30 us at
+#: 1 kHz (the p95 tracking spent about 10 us a sample on a quiet host, 250 us on a noisy one)
+SPIN_BUDGET = 0.03
 #: a wake-up this late means the process stalled: the schedule skips instead of replaying
 STALL_NS = 5_000_000
 
@@ -53,6 +59,8 @@ class TickSchedule:
         self.adapt = adapt
         self._lead_max = max(lead_ns, min(LEAD_MAX_NS, period_ns // 2))
         self._lead_min = min(LEAD_MIN_NS, lead_ns)
+        self._spin_budget_ns = int(SPIN_BUDGET * period_ns)
+        self.spin_ns = 0  #: the busy-wait before the deadline, a running mean over about 64 samples, ns
         self._clock = clock
         self._sleep = sleep_until_ns or DeadlineSleeper().sleep_until_ns
         self.t0_ns = 0
@@ -80,7 +88,9 @@ class TickSchedule:
         self.over_ns = over
         if over <= self.stall_ns:
             if self.adapt:
-                lead = self.lead_ns + (LEAD_UP_NS if over > 0 else -LEAD_DOWN_NS)
+                self.spin_ns += ((-over if over < 0 else 0) - self.spin_ns) >> 6
+                up = over > 0 and self.spin_ns <= self._spin_budget_ns
+                lead = self.lead_ns + (LEAD_UP_NS if up else -LEAD_DOWN_NS)
                 self.lead_ns = self._lead_min if lead < self._lead_min else (self._lead_max if lead > self._lead_max else lead)
             return 0
         skip = (over // self.period_ns + 1) * self.period_ns
