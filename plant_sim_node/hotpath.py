@@ -11,12 +11,14 @@ Python, in the same Book. Either way the node integrates the next sample right a
 """
 from __future__ import annotations
 
+import struct
 import time
 
 from gimc_ros.ros.cdr import unpack_command
 from gimc_ros.ros.plant_native import RING, STALLED
 
 NS = 1_000_000_000
+_STAMP = struct.Struct("<iI")
 LATE_EVERY = 10  #: late_command events: at most one per this many samples (the largest since the last)
 
 
@@ -116,17 +118,22 @@ class PlantHotPath:
         """Once per sample with --stats-out (native path): the probes of the first answers C
         took in the last cycle (their transport; for sample k's, publish -> taken and taken ->
         queued)."""
-        out, probe = self.io.out, self.probe
         first_j, arrival, applied = self.io.firsts
         t0, P = self.ticks.t0_ns, self.period_ns
-        for i in range(out.n):
+        for i in range(self.io.out.n):
             j = first_j[i]
             if j >= 0:
-                now = arrival[i]
-                probe["lat"].put(j, now - (t0 + j * P))
-                if j == k:
-                    probe["rtt"].put(j, now - self._sent_ns)
-                    probe["apply"].put(j, applied[i] - now)
+                self._probe_first(j, k, arrival[i] - (t0 + j * P), arrival[i], applied[i])
+
+    def _probe_first(self, j: int, k: int, transport: int, now: int, applied: int) -> None:
+        """Once per first answer with --stats-out: its transport and taken -> queued (every
+        answer, also one taken after its sample's wait: bench adds the two for the latency), and
+        for sample k's own, publish -> taken."""
+        probe = self.probe
+        probe["lat"].put(j, transport)
+        probe["apply"].put(j, applied - now)
+        if j == k:
+            probe["rtt"].put(j, now - self._sent_ns)
 
     def _sent(self, k: int, p0: int, p1: int) -> None:
         """Once per sample: sample k went out at ``p0`` (the call took until ``p1``)."""
@@ -186,11 +193,20 @@ class PlantHotPath:
             self._drain_commands()
 
     def _drain_commands(self) -> None:
-        """Take and apply every command waiting (usually one, or none)."""
+        """Take and apply every command waiting (usually one, or none); malformed CDR as
+        plantio.c takes it: too short for a stamp, dropped and counted (``runts``), else no
+        effort (NaN)."""
         take = self.sub_cmd.take
         b = take()
         while b is not None:
-            self._apply(*unpack_command(b), time.monotonic_ns())
+            now = time.monotonic_ns()
+            try:
+                self._apply(*unpack_command(b), now)
+            except (struct.error, ValueError, IndexError):  # rare: a foreign writer's bytes
+                if len(b) < 12:
+                    self.book.runts += 1
+                else:
+                    self._apply(*_STAMP.unpack_from(b, 4), float("nan"), now)
             b = take()
 
     def _apply(self, sec: int, nsec: int, current: float, now: int) -> None:
@@ -216,7 +232,8 @@ class PlantHotPath:
                 lat = (now - (t0 + self.sim.sample * P)) * 1e-9 * b.sim_per_wall
                 self.sim.command(current, lat if lat > 0.0 else 0.0)
             return
-        first = not b.flags[j % RING]
+        flags = self._flags
+        first = not flags[j % RING]
         if self.lockstep:
             if j != k or not first:
                 b.unmatched += 1  # an answer that came after its timeout: ignored
@@ -232,10 +249,7 @@ class PlantHotPath:
                 if transport > b.late_max:
                     b.late_max = transport
             if first and self.probe:
-                self.probe["lat"].put(j, transport)
-                if j == k:
-                    self.probe["rtt"].put(j, now - self._sent_ns)
-                    self.probe["apply"].put(j, time.monotonic_ns() - now)
+                self._probe_first(j, k, transport, now, time.monotonic_ns())
         if first:
-            b.flags[j % RING] = 1
+            flags[j % RING] = 1
             b.answered += 1

@@ -32,7 +32,7 @@ class PlantStatus:
         b = self.book
         d = {"published": self.published, "commands": b.commands, "answered": b.answered,
              "unmatched": b.unmatched, "timeouts": self.timeouts, "late_ticks": self.late_ticks,
-             "late_commands": b.late_commands,
+             "late_commands": b.late_commands, "runt_commands": b.runts,
              "stall_skips": self.ticks.skips, "stall_skipped_ms": self.ticks.skipped_ns * 1e-6,
              "max_tick_lateness_us": self.max_lateness_ns * 1e-3, "max_tick_lateness_sample": self.max_lateness_k,
              "t_sim_s": sim.t_s, "gap_m": sim.gap_m, "contact": sim.contact or "none",

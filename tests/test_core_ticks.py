@@ -92,7 +92,8 @@ def test_the_lead_settles_where_about_5_percent_of_wake_ups_are_late():
 
 def test_on_a_noisy_host_the_busy_wait_keeps_to_its_budget():
     # the sleep wakes 30 us late, but one in eight wake-ups 0-2 ms late (a noisy VM): the p95 is
-    # far over the cap, and tracking it alone spun about 270 us a sample (27 % of a core)
+    # far over the cap, and tracking it alone spun 222 us a sample (22 % of a core; measured with
+    # SPIN_BUDGET set to 10)
     rng = np.random.default_rng(4)
     late = 30_000 + np.where(rng.random(40_000) < 0.125, rng.uniform(0, 2_000_000, 40_000), 0)
     clock = JitterClock(late)
@@ -105,7 +106,7 @@ def test_on_a_noisy_host_the_busy_wait_keeps_to_its_budget():
         ts.spin_to_deadline()
         ts.advance()
     mean_spin = np.mean(spins[5_000:])
-    assert mean_spin < 1.3 * SPIN_BUDGET * P, mean_spin  # the old rule: ~270 us
+    assert mean_spin < 1.3 * SPIN_BUDGET * P, mean_spin  # 33 us; the old rule 222 us
     assert ts.lead_ns > 40_000, ts.lead_ns  # still ahead of the usual 30 us: not collapsed to the floor
     assert np.mean(np.array(spins[5_000:]) > 0) > 0.5  # most samples still published on t_k
 

@@ -26,7 +26,7 @@ class Out(ctypes.Structure):
     """plantio.c pio_out_t: what the last call took and measured."""
 
     _fields_ = [("woke_ns", ctypes.c_int64), ("pub0_ns", ctypes.c_int64), ("pub1_ns", ctypes.c_int64),
-                ("n", ctypes.c_int64), ("got", ctypes.c_int64), ("dropped", ctypes.c_int64),
+                ("n", ctypes.c_int64), ("got", ctypes.c_int64),
                 ("sec", ctypes.c_int64 * MAX_CMDS), ("nsec", ctypes.c_int64 * MAX_CMDS),
                 ("arrival_ns", ctypes.c_int64 * MAX_CMDS), ("current", ctypes.c_double * MAX_CMDS),
                 ("first_j", ctypes.c_int64 * MAX_CMDS), ("applied_ns", ctypes.c_int64 * MAX_CMDS)]
@@ -40,7 +40,7 @@ class Book(ctypes.Structure):
     _fields_ = [(n, ctypes.c_int64) for n in ("started", "k", "t0_ns", "t0_wall_ns", "period_ns", "late_ns", "substeps")] \
         + [("sim_per_wall", ctypes.c_double)] \
         + [(n, ctypes.c_int64) for n in ("commands", "answered", "unmatched", "warm_answers", "late_commands",
-                                         "late_max", "lat_n")] \
+                                         "late_max", "runts", "lat_n")] \
         + [("lat", ctypes.c_int64 * RING), ("flags", ctypes.c_uint8 * RING),
            ("sim", ctypes.c_void_p), ("command", ctypes.c_void_p), ("substep", ctypes.c_void_p)]
 
@@ -80,10 +80,14 @@ def load() -> ctypes.CDLL:
                "pio_cycle": ([vp, i64, i64, i64, ctypes.c_int32, ctypes.c_uint32, ctypes.c_float, i64], ctypes.c_int),
                "pio_state": ([vp, ctypes.c_int32, ctypes.c_uint32, ctypes.c_double, ctypes.c_double, ctypes.c_double],
                              ctypes.c_int),
-               "pio_take": ([vp], ctypes.c_int), "pio_effort0": ([ctypes.c_char_p, i64], ctypes.c_double),
+               "pio_out_size": ([], i64), "pio_book_size": ([], i64), "pio_effort0": ([ctypes.c_char_p, i64], ctypes.c_double),
                "pio_attach_book": ([vp, ctypes.POINTER(Book)], None),
                "book_apply": ([ctypes.POINTER(Book), ctypes.c_int32, ctypes.c_uint32, ctypes.c_double, i64], i64)}
         declare(lib, sig)
+        for name, mirror in (("pio_out_size", Out), ("pio_book_size", Book)):
+            if getattr(lib, name)() != ctypes.sizeof(mirror):
+                raise NativeUnavailable(f"plantio.c {name}() {getattr(lib, name)()} != the ctypes mirror's "
+                                        f"{ctypes.sizeof(mirror)} (RING or MAX_CMDS differ?)")
         _LIB = lib
     return _LIB
 
@@ -111,7 +115,6 @@ class PlantIO:
                 self.close()
                 raise NativeUnavailable(f"pio_attach_state failed ({r})")
         self._cycle = self.lib.pio_cycle
-        self._take = self.lib.pio_take
         self._state = self.lib.pio_state
         #: views of out's arrays for the probes, bound once (a field access builds a new ctypes object)
         self.firsts = (self.out.first_j, self.out.arrival_ns, self.out.applied_ns)
@@ -120,7 +123,7 @@ class PlantIO:
         """From now on each command taken is queued in ``sim`` (a
         :class:`~gimc_ros.ros.sim_native.NativeMaglev`) and counted in ``book``, in C."""
         bind_book(book, sim)
-        self._book = book  # kept alive as long as C holds its address
+        self._book, self._sim = book, sim  # kept alive as long as C holds their addresses
         self.lib.pio_attach_book(self.h, ctypes.byref(book))
 
     def cycle(self, wake_ns: int, deadline_ns: int, stall_ns: int, sec: int, nsec: int, gap_m: float,
@@ -133,10 +136,6 @@ class PlantIO:
         """Once per sample when due, after the commands are queued: true_state (stamp sec/nsec,
         the true gap, velocity and current at t_k) published from C; 0, or negative on error."""
         return self._state(self.h, sec, nsec, x_m, v_m_s, i_A)
-
-    def take(self) -> int:
-        """The commands waiting now, without waiting (into :attr:`out`)."""
-        return self._take(self.h)
 
     def close(self) -> None:
         """Frees the C side; never while a cycle runs (the loop thread has stopped)."""
@@ -157,4 +156,6 @@ def bind_book(book: Book, sim) -> None:
 def apply_in_c(book: Book, sec: int, nsec: int, current: float, now_ns: int) -> int:
     """plantio.c book_apply on one command (tests/test_plant_book.py against the Python rules):
     the sample it first answers, or -1."""
+    if not book.command:
+        raise ValueError("apply_in_c: the book is bound to no simulator (bind_book)")
     return load().book_apply(ctypes.byref(book), sec, nsec, current, now_ns)

@@ -42,7 +42,6 @@ typedef struct {
   int64_t woke_ns, pub0_ns, pub1_ns;  /* wake-up, publish call start and end (monotonic) */
   int64_t n;                          /* commands taken */
   int64_t got;                        /* 1 if the command echoing the stamp was among them */
-  int64_t dropped;                    /* runts, and commands beyond MAX_CMDS in one call (not in the arrays) */
   int64_t sec[MAX_CMDS], nsec[MAX_CMDS], arrival_ns[MAX_CMDS];
   double current[MAX_CMDS];           /* effort[0]; NaN: no effort */
   int64_t first_j[MAX_CMDS];          /* with a book: the sample this first answer is to, else -1 */
@@ -54,7 +53,7 @@ typedef struct {
 typedef struct {
   int64_t started, k, t0_ns, t0_wall_ns, period_ns, late_ns, substeps;  /* set by the caller */
   double sim_per_wall;                /* simulated time per wall-clock time */
-  int64_t commands, answered, unmatched, warm_answers, late_commands, late_max;
+  int64_t commands, answered, unmatched, warm_answers, late_commands, late_max, runts;
   int64_t lat_n;                      /* transports ever written to lat */
   int64_t lat[RING];                  /* command transport latency (arrival - t_j), ns */
   uint8_t flags[RING];                /* sample j answered */
@@ -153,13 +152,13 @@ static int take_all(pio_t *h, int64_t want_ns) {
     if (rcl_take_serialized_message(h->sub, &h->rx, &info, NULL) != RCL_RET_OK) { rcutils_reset_error(); break; }
     int64_t now = mono_ns();
     const uint8_t *b = h->rx.buffer; size_t len = h->rx.buffer_length;
-    if (len < 12) { o->dropped++; continue; }  /* a runt */
+    if (len < 12) { if (h->book) h->book->runts++; continue; }  /* a runt: no stamp, dropped */
     int32_t sec; uint32_t nsec;
     memcpy(&sec, b + 4, 4); memcpy(&nsec, b + 8, 4);
     double e = effort0(b, len);
     if ((int64_t)sec * NS + nsec == want_ns) got = 1;
     int64_t j = h->book ? book_apply(h->book, sec, nsec, e, now) : -1;
-    if (o->n >= MAX_CMDS) { o->dropped++; continue; }  /* a flood: applied (with a book), not listed */
+    if (o->n >= MAX_CMDS) continue;  /* a flood: applied (with a book), not listed */
     int64_t i = o->n++;
     o->sec[i] = sec; o->nsec[i] = nsec; o->arrival_ns[i] = now; o->current[i] = e;
     o->first_j[i] = j; o->applied_ns[i] = h->book ? mono_ns() : 0;
@@ -260,12 +259,9 @@ int pio_state(pio_t *h, int32_t sec, uint32_t nsec, double x_m, double v_m_s, do
   return 0;
 }
 
-/* Take what is waiting, without waiting (commands that came after the last cycle's wait). */
-int pio_take(pio_t *h) {
-  h->out->n = 0;
-  h->out->got = 0;
-  return h->ready ? wait_command(h, -1, 0) : -1;
-}
+/* The structures' sizes (plant_native.load checks them against the ctypes mirrors). */
+int64_t pio_out_size(void) { return (int64_t)sizeof(pio_out_t); }
+int64_t pio_book_size(void) { return (int64_t)sizeof(pio_book_t); }
 
 /* The command parser alone (tests/test_native.py against cdr.unpack_command). */
 double pio_effort0(const uint8_t *b, int64_t len) { return len < 12 ? NAN : effort0(b, (size_t)len); }
