@@ -179,7 +179,11 @@ def run_one(kind: str, duration: float, rate: float, domain: int, hog: bool = Fa
     }
     if kind == "ours":
         res["stages_us"] = {k: _pct(v) for k, v in breakdown(p, c).items()}
-        res["latency_us"] = _pct((lat + np.asarray(p["command_apply_ns"], dtype=float)) / 1e3)
+        tot = lat + np.asarray(p["command_apply_ns"], dtype=float)  # t_k -> queued in the simulator
+        # as the floor counts its round trips: the answers within their own period (the share is
+        # same_sample_share); and every answer, those taken in a later sample's wait too
+        res["latency_us"] = _pct(tot[tot < period_ns] / 1e3)
+        res["latency_all_us"] = _pct(tot / 1e3)
     res["_series"] = {"late_us": (late / 1e3).tolist(), "latency_us": (lat / 1e3).tolist()}
     return res
 

@@ -71,6 +71,8 @@ def print_report(res: dict) -> None:
              lambda r: f"{r['missed_deadlines']} ({r.get('stall_skips', 0)} stall skips)"),
             ("latency p50/p99/p99.9 us", lambda r: "/".join(fmt(r["latency_us"][k], ".0f") for k in ("p50", "p99", "p999"))),
             ("command within its sample", lambda r: f"{100 * r['same_sample_share']:.2f} %"),
+            ("latency, every answer p50/p99/p99.9", lambda r: "/".join(fmt(r["latency_all_us"][k], ".0f") for k in ("p50", "p99", "p999"))
+             if "latency_all_us" in r else "-"),
             ("plant CPU % (steady) / peak RSS MB", lambda r: _cpu(r["plant"])),
             ("controller CPU % (steady) / RSS MB", lambda r: _cpu(r["controller"]))]
     base = res.get("baseline")
