@@ -201,12 +201,13 @@ class PlantHotPath:
         while b is not None:
             now = time.monotonic_ns()
             try:
-                self._apply(*unpack_command(b), now)
+                cmd = unpack_command(b)
             except (struct.error, ValueError, IndexError):  # rare: a foreign writer's bytes
-                if len(b) < 12:
-                    self.book.runts += 1
-                else:
-                    self._apply(*_STAMP.unpack_from(b, 4), float("nan"), now)
+                cmd = None if len(b) < 12 else (*_STAMP.unpack_from(b, 4), float("nan"))
+            if cmd is None:
+                self.book.runts += 1
+            else:
+                self._apply(*cmd, now)
             b = take()
 
     def _apply(self, sec: int, nsec: int, current: float, now: int) -> None:
