@@ -18,7 +18,6 @@ from gimc_ros.ros.cdr import unpack_command
 from gimc_ros.ros.plant_native import RING, STALLED
 
 NS = 1_000_000_000
-_STAMP = struct.Struct("<iI")
 LATE_EVERY = 10  #: late_command events: at most one per this many samples (the largest since the last)
 
 
@@ -194,18 +193,16 @@ class PlantHotPath:
 
     def _drain_commands(self) -> None:
         """Take and apply every command waiting (usually one, or none); malformed CDR as
-        plantio.c takes it: too short for a stamp, dropped and counted (``runts``), else no
-        effort (NaN)."""
+        plantio.c takes it: too short for a stamp, dropped and counted (``runts``), else a
+        command with no effort (NaN), which is neither applied nor counted."""
         take = self.sub_cmd.take
         b = take()
         while b is not None:
             now = time.monotonic_ns()
             try:
                 cmd = unpack_command(b)
-            except (struct.error, ValueError, IndexError):  # rare: a foreign writer's bytes
-                cmd = None if len(b) < 12 else (*_STAMP.unpack_from(b, 4), float("nan"))
-            if cmd is None:
-                self.book.runts += 1
+            except (struct.error, ValueError):  # rare: a foreign writer's bytes (no effort: not applied)
+                self.book.runts += len(b) < 12
             else:
                 self._apply(*cmd, now)
             b = take()

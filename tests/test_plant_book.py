@@ -51,21 +51,22 @@ def libs():
     return plant_native.load(), sim_native.load()
 
 
-def _stream(rng, k: int, t0: int, wall0: int, wall_before: int):
+def _stream(rng, k: int, t0: int, wall0: int, wall_before: int | None):
     """Sample k's commands: (sec, nsec, current, arrival_ns) of every kind, seeded
-    (``wall_before``: the stamps' origin before the last stall)."""
+    (``wall_before``: just after a stall, the stamps' origin before it)."""
     out = []
     for _ in range(rng.integers(0, 4)):
-        kind = rng.choice(["on_time"] * 6 + ["late", "repeat", "old", "future", "warm_up", "nan", "off_grid",
-                                             "before_stall"])
-        if kind == "before_stall":  # answers a sample stamped on the schedule the stall left
-            wall0, kind = wall_before, "late"
+        kinds = ["on_time"] * 6 + ["late", "repeat", "old", "future", "warm_up", "nan", "off_grid"]
+        kind = "before_stall" if wall_before is not None and rng.random() < 0.5 else rng.choice(kinds)
+        origin = wall0
+        if kind == "before_stall":  # a late answer to a sample stamped on the schedule the stall left
+            origin, kind = wall_before, "late"
         j = {"late": k - int(rng.integers(1, 5)), "old": k - RING - int(rng.integers(0, 3)),
              "future": k + int(rng.integers(1, 3)), "warm_up": -int(rng.integers(1, 4))}.get(kind, k)
         off = int(rng.integers(-P // 2 + 1, P // 2)) if kind == "off_grid" else 0
         current = math.nan if kind == "nan" else float(rng.uniform(-0.5, 2.5))
         arrival = t0 + k * P + int(rng.integers(-P // 5, 3 * P // 2))  # also before the sample's start
-        out.append((*divmod(wall0 + j * P + off, NS), current, arrival))
+        out.append((*divmod(origin + j * P + off, NS), current, arrival))
         if kind == "repeat":
             out.append(out[-1][:3] + (arrival + int(rng.integers(0, P // 4)),))
     return out
@@ -98,7 +99,8 @@ def test_c_bookkeeping_equals_python_command_by_command(libs, seed):
             sim.delay_s = 0.002 if 2000 <= k < 2500 else 0.0
             if k:
                 sim.advance()
-        for sec, nsec, current, arrival in _stream(rng, k, t0, wall0, wall_before):
+        after_stall = wall_before if 3000 <= k < 3006 or 4500 <= k < 4506 else None
+        for sec, nsec, current, arrival in _stream(rng, k, t0, wall0, after_stall):
             clamped += arrival < t0 + sims[0].sample * P
             counted += k >= 20 and current == current
             before = py_book.answered
@@ -163,6 +165,7 @@ def test_python_path_takes_malformed_commands_as_the_c_does(libs):
     py.sub_cmd = _Reader([b"\x00\x01\x00\x00\x01", truncated, good])
     py._drain_commands()
     assert (b.runts, b.commands, b.answered) == (1, 1, 1)  # the truncated one: no effort, not counted
+    assert math.isnan(libs[0].pio_effort0(truncated, len(truncated)))  # C's parser: no effort either
     assert sim._s.q_n == 1 and sim._s.q_val[sim._s.q_head] == 1.25
     bind_book(b, sim)
     assert apply_in_c(b, 1_700_000_000, 0, math.nan, 10 * NS) == -1 and b.commands == 1  # C: NaN alike

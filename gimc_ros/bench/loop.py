@@ -16,6 +16,10 @@ Per sample k, from the nodes' ``--stats-out`` probes (aligned by the measurement
 * ``apply``: unpack + queue in the simulator;
 * ``latency``: sample instant t_k -> command applied (the sum, measured directly).
 
+The stages cover every answered sample. The summary's ``latency_us`` counts, as the floor counts
+its round trips, the answers taken in their own sample's wait (:func:`latency_split`; their share
+is ``same_sample_share``); ``latency_all_us`` every answer.
+
 A deadline is *missed* when a tick leaves its sleep more than half a period late. CPU time and peak
 RSS of each process come from ``os.wait4``. Machines are noisy: compare with the floor run in the
 same minutes, never with figures from another day.
@@ -160,6 +164,7 @@ def run_one(kind: str, duration: float, rate: float, domain: int, hog: bool = Fa
     late = np.asarray(p["tick_lateness_ns"], dtype=float)
     lat = np.asarray(p["latency_ns"], dtype=float)
     answered = int(np.isfinite(lat).sum())
+    lat_own, lat_all, share = latency_split(p, period_ns)
     res = {
         "samples": int(p["published"]),
         "expected_samples": int(p.get("scheduled", p["published"])),
@@ -168,8 +173,7 @@ def run_one(kind: str, duration: float, rate: float, domain: int, hog: bool = Fa
         "stall_skips": int(p.get("stall_skips", 0)),  # wake-ups > 5 ms late (among the missed deadlines)
         "missed_samples": int(p.get("scheduled", p["published"]) - p["published"]) + int(len(lat) - answered),
         "period_error_us": _pct(np.abs(late) / 1e3, (50, 99)),
-        "latency_us": _pct(lat / 1e3),
-        "same_sample_share": float(np.mean(lat[np.isfinite(lat)] < period_ns)) if answered else 0.0,
+        "latency_us": lat_own, "latency_all_us": lat_all, "same_sample_share": share,
         "step_us": _pct(np.asarray(c["step_ns"], dtype=float) / 1e3, (50, 99)),
         # ours only: stamp -> the controller's receive (the forward half of the latency)
         "forward_latency_us": _pct(np.asarray(c.get("rx_latency_ns", []), dtype=float) / 1e3),
@@ -179,13 +183,24 @@ def run_one(kind: str, duration: float, rate: float, domain: int, hog: bool = Fa
     }
     if kind == "ours":
         res["stages_us"] = {k: _pct(v) for k, v in breakdown(p, c).items()}
-        tot = lat + np.asarray(p["command_apply_ns"], dtype=float)  # t_k -> queued in the simulator
-        # as the floor counts its round trips: the answers within their own period (the share is
-        # same_sample_share); and every answer, those taken in a later sample's wait too
-        res["latency_us"] = _pct(tot[tot < period_ns] / 1e3)
-        res["latency_all_us"] = _pct(tot / 1e3)
     res["_series"] = {"late_us": (late / 1e3).tolist(), "latency_us": (lat / 1e3).tolist()}
     return res
+
+
+def latency_split(p: dict, period_ns: float) -> tuple[dict, dict, float]:
+    """The plant's probes -> (latency over the answers taken in their own sample's wait, as the
+    floor's ping counts an echo taken in its own period's wait, timed at the take; latency over
+    every answer; the share of answers in their own wait). Latency is t_k -> queued
+    (``latency_ns`` + ``command_apply_ns``); a probe set without the own-wait mark
+    (``publish_to_command_ns``, the baseline's) takes the answers within one period."""
+    lat = np.asarray(p["latency_ns"], dtype=float)
+    apply = p.get("command_apply_ns") or []
+    tot = lat + np.nan_to_num(np.asarray(apply, dtype=float)) if len(apply) == len(lat) else lat
+    answered = np.isfinite(tot)
+    mark = p.get("publish_to_command_ns") or []
+    own = np.isfinite(np.asarray(mark, dtype=float)) & answered if len(mark) == len(lat) else answered & (tot < period_ns)
+    share = float(own.sum() / answered.sum()) if answered.any() else 0.0
+    return _pct(tot[own] / 1e3), _pct(tot / 1e3), share
 
 
 def breakdown(p: dict, c: dict) -> dict:
@@ -287,6 +302,7 @@ def sweep(rates, duration: float, domain: int, floor: Path | None = None, hot_pa
         share = min(1.0, (o["missed_samples"] + late + o["missed_deadlines"]) / max(1, o["expected_samples"]))
         row = {"rate_hz": r, "missed_share": share, "holds": share < 1e-3,
                "latency_p50_us": o["latency_us"]["p50"], "latency_p99_us": o["latency_us"]["p99"],
+               "latency_all_p99_us": o["latency_all_us"]["p99"],
                "missed_deadlines": o["missed_deadlines"], "missed_samples": o["missed_samples"], "samples": o["samples"],
                "same_sample_share": o["same_sample_share"]}
         f = run_floor(floor, duration, r, domain + 2 * i + 1) if floor is not None else None

@@ -22,14 +22,14 @@ def cmd_bench(args) -> int:
         if args.json:
             print(json.dumps(rows, indent=2))
         else:
-            print("rate Hz   samples  missed deadlines  missed samples  share     latency p50/p99 us  holds"
+            print("rate Hz   samples  missed deadlines  missed samples  share     latency p50/p99/p99 all us  holds"
                   "   floor share  floor rtt p99 us  floor holds")
             for r in rows:
-                lat = f"{fmt(r['latency_p50_us'])}/{fmt(r['latency_p99_us'])}"
+                lat = f"{fmt(r['latency_p50_us'])}/{fmt(r['latency_p99_us'])}/{fmt(r['latency_all_p99_us'])}"
                 fl = (f"   {r['floor_missed_share']:.5f}  {fmt(r['floor_rtt_p99_us']):>16s}  {r['floor_holds']}"
                       if "floor_holds" in r else "   (no floor)")
                 print(f"{r['rate_hz']:7.0f} {r['samples']:9d} {r['missed_deadlines']:17d} {r['missed_samples']:15d}"
-                      f"  {r['missed_share']:.5f}  {lat:>18s}  {str(r['holds']):5s}" + fl)
+                      f"  {r['missed_share']:.5f}  {lat:>26s}  {str(r['holds']):5s}" + fl)
             for key, who in (("holds", "ours"), ("floor_holds", "the floor"),
                              ("holds_next_to_floor", "ours within 0.1 points of the floor's share")):
                 held = [r["rate_hz"] for r in rows if r.get(key)]
@@ -71,8 +71,8 @@ def print_report(res: dict) -> None:
              lambda r: f"{r['missed_deadlines']} ({r.get('stall_skips', 0)} stall skips)"),
             ("latency p50/p99/p99.9 us", lambda r: "/".join(fmt(r["latency_us"][k], ".0f") for k in ("p50", "p99", "p999"))),
             ("command within its sample", lambda r: f"{100 * r['same_sample_share']:.2f} %"),
-            ("latency, every answer p50/p99/p99.9", lambda r: "/".join(fmt(r["latency_all_us"][k], ".0f") for k in ("p50", "p99", "p999"))
-             if "latency_all_us" in r else "-"),
+            ("latency, every answer p50/p99/p99.9",
+             lambda r: "/".join(fmt(r["latency_all_us"][k], ".0f") for k in ("p50", "p99", "p999"))),
             ("plant CPU % (steady) / peak RSS MB", lambda r: _cpu(r["plant"])),
             ("controller CPU % (steady) / RSS MB", lambda r: _cpu(r["controller"]))]
     base = res.get("baseline")

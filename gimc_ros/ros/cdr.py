@@ -174,7 +174,7 @@ def unpack_joint_state(b) -> tuple[int, int, str, list, list, list, list]:
 
     def string(off):
         n = _U32.unpack_from(b, off)[0]
-        s = bytes(b[off + 4:off + 4 + n - 1]).decode("utf-8")
+        s = bytes(b[off + 4:off + 4 + n - 1]).decode("utf-8", "replace")  # as plantio.c: bytes are skipped
         return s, _align(off + 4 + n, 4)
 
     frame_id, off = string(off)
