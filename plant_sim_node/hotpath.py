@@ -92,6 +92,7 @@ class PlantHotPath:
         """Once per sample (Python path and lockstep): sample k's gap published from Python."""
         p0 = time.monotonic_ns()
         self.pub_gap.publish(self._gap_buf.pack(*divmod(self._t0_wall + k * self.period_ns, NS), gap))
+        self.book.published += 1
         self._sent(k, p0, time.monotonic_ns())
         self._keep_state(k, gap)
 
@@ -135,9 +136,9 @@ class PlantHotPath:
             probe["rtt"].put(j, now - self._sent_ns)
 
     def _sent(self, k: int, p0: int, p1: int) -> None:
-        """Once per sample: sample k went out at ``p0`` (the call took until ``p1``)."""
+        """Once per sample: sample k went out at ``p0`` (the call took until ``p1``; counted in
+        the Book: by C on the native path, before its answer can be)."""
         self._sent_ns = p0
-        self.published += 1
         if self.probe:
             self.probe["pub"].put(k, p1 - p0)
             self.probe["slot"].put(k, k + self.ticks.skipped_ns // self.period_ns)

@@ -140,7 +140,6 @@ class PlantSimNode(PlantHotPath, PlantStartup, PlantScenario, PlantStatus, Valid
         self.probe = {n: RunProbe(cap) for n in names}
 
     def _init_counters(self) -> None:
-        self.published = 0
         #: commands, answered (distinct samples answered by a command echoing their stamp),
         #: unmatched (stamps of no recent sample), warm-up answers, late commands, the answered
         #: flags and the transport ring: counted in C on the native path, by _apply otherwise

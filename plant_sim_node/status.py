@@ -14,11 +14,12 @@ class PlantStatus:
     def probes(self) -> dict:
         """The whole run's probes, for ``--stats-out`` (gimc bench)."""
         n = self.book.k + 1
-        out = {"published": self.published, "warmup_published": self.warmup_published,
+        published = self.book.published
+        out = {"published": published, "warmup_published": self.warmup_published,
                "warmup_skipped": self.warmup_skipped,
                "scheduled": n, "stall_skipped_samples": self.ticks.skipped_ns // self.period_ns,
                "stall_skips": self.ticks.skips,
-               "published_true_state": -(-self.published // self.v["true_state_every"]),
+               "published_true_state": -(-published // self.v["true_state_every"]),
                "gap_m": self.sim.gap_m, "contact": self.sim.contact, "period_ns": self.period_ns,
                "timing": self.timing, "stamp0_ns": self._t0_wall - self.ticks.skipped_ns}
         for name, key in (("slot", "slot"), ("late", "tick_lateness_ns"), ("lat", "latency_ns"), ("pub", "gap_publish_ns"),
@@ -30,7 +31,9 @@ class PlantStatus:
         """Snapshot for /diagnostics (executor thread; copies, never blocks the loop)."""
         sim = self.sim
         b = self.book
-        d = {"published": self.published, "commands": b.commands, "answered": b.answered,
+        answered = b.answered  # read before published: C counts a sample before its answer, so
+        # answered <= published holds in the snapshot while the loop runs without the GIL
+        d = {"published": b.published, "commands": b.commands, "answered": answered,
              "unmatched": b.unmatched, "timeouts": self.timeouts, "late_ticks": self.late_ticks,
              "late_commands": b.late_commands, "runt_commands": b.runts,
              "stall_skips": self.ticks.skips, "stall_skipped_ms": self.ticks.skipped_ns * 1e-6,

@@ -39,7 +39,7 @@ class Book(ctypes.Structure):
 
     _fields_ = [(n, ctypes.c_int64) for n in ("started", "k", "t0_ns", "t0_wall_ns", "period_ns", "late_ns", "substeps")] \
         + [("sim_per_wall", ctypes.c_double)] \
-        + [(n, ctypes.c_int64) for n in ("commands", "answered", "unmatched", "warm_answers", "late_commands",
+        + [(n, ctypes.c_int64) for n in ("published", "commands", "answered", "unmatched", "warm_answers", "late_commands",
                                          "late_max", "runts", "lat_n")] \
         + [("lat", ctypes.c_int64 * RING), ("flags", ctypes.c_uint8 * RING),
            ("sim", ctypes.c_void_p), ("command", ctypes.c_void_p), ("substep", ctypes.c_void_p)]

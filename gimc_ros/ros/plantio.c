@@ -53,6 +53,7 @@ typedef struct {
 typedef struct {
   int64_t started, k, t0_ns, t0_wall_ns, period_ns, late_ns, substeps;  /* set by the caller */
   double sim_per_wall;                /* simulated time per wall-clock time */
+  int64_t published;                  /* samples published (counted before their answers can be) */
   int64_t commands, answered, unmatched, warm_answers, late_commands, late_max, runts;
   int64_t lat_n;                      /* transports ever written to lat */
   int64_t lat[RING];                  /* command transport latency (arrival - t_j), ns */
@@ -245,6 +246,7 @@ int pio_cycle(pio_t *h, int64_t wake_ns, int64_t deadline_ns, int64_t stall_ns, 
   o->pub0_ns = now;
   rcl_publish_serialized_message(h->pub, &h->m_gap, NULL);
   o->pub1_ns = mono_ns();
+  if (h->book) h->book->published++;
   return wait_command(h, (int64_t)sec * NS + nsec, until_ns);
 }
 
