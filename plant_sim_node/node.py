@@ -140,9 +140,9 @@ class PlantSimNode(PlantHotPath, PlantStartup, PlantScenario, PlantStatus, Valid
         self.probe = {n: RunProbe(cap) for n in names}
 
     def _init_counters(self) -> None:
-        #: commands, answered (distinct samples answered by a command echoing their stamp),
+        #: published, commands, answered (distinct samples answered by a command echoing their stamp),
         #: unmatched (stamps of no recent sample), warm-up answers, late commands, the answered
-        #: flags and the transport ring: counted in C on the native path, by _apply otherwise
+        #: flags and the transport ring: counted in C on the native path, by hotpath otherwise
         self.book = b = Book(k=-1, period_ns=self.period_ns, substeps=SUBSTEPS, sim_per_wall=self._sim_per_wall,
                              late_ns=int(LATE_COMMAND_S / TS_S * self.period_ns))
         self._flags = b.flags  # a view of the Book's

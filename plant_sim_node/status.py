@@ -31,8 +31,9 @@ class PlantStatus:
         """Snapshot for /diagnostics (executor thread; copies, never blocks the loop)."""
         sim = self.sim
         b = self.book
-        answered = b.answered  # read before published: C counts a sample before its answer, so
-        # answered <= published holds in the snapshot while the loop runs without the GIL
+        answered = b.answered  # read before published, and keep the two reads adjacent: C counts a
+        # sample before its answer, so answered <= published holds in the snapshot while the loop
+        # runs without the GIL
         d = {"published": b.published, "commands": b.commands, "answered": answered,
              "unmatched": b.unmatched, "timeouts": self.timeouts, "late_ticks": self.late_ticks,
              "late_commands": b.late_commands, "runt_commands": b.runts,

@@ -33,9 +33,11 @@ class Out(ctypes.Structure):
 
 
 class Book(ctypes.Structure):
-    """plantio.c pio_book_t: the plant's command bookkeeping, written by C on the native path
-    (book_apply) and by :meth:`plant_sim_node.hotpath.PlantHotPath._apply` on the Python path;
-    ``t0_ns``/``t0_wall_ns`` mirror the schedule's (set at sample 0 and on a stall)."""
+    """plantio.c pio_book_t: the plant's sample and command counts, written by C on the native
+    path (pio_cycle, book_apply) and by :mod:`plant_sim_node.hotpath` on the Python path
+    (``_publish_python``, ``_apply``); ``t0_ns``/``t0_wall_ns`` mirror the schedule's (set at
+    sample 0 and on a stall). The executor reads it without the GIL's help on the native path:
+    ``answered`` before ``published`` (C counts a sample before its answer)."""
 
     _fields_ = [(n, ctypes.c_int64) for n in ("started", "k", "t0_ns", "t0_wall_ns", "period_ns", "late_ns", "substeps")] \
         + [("sim_per_wall", ctypes.c_double)] \
@@ -80,7 +82,8 @@ def load() -> ctypes.CDLL:
                "pio_cycle": ([vp, i64, i64, i64, ctypes.c_int32, ctypes.c_uint32, ctypes.c_float, i64], ctypes.c_int),
                "pio_state": ([vp, ctypes.c_int32, ctypes.c_uint32, ctypes.c_double, ctypes.c_double, ctypes.c_double],
                              ctypes.c_int),
-               "pio_out_size": ([], i64), "pio_book_size": ([], i64), "pio_effort0": ([ctypes.c_char_p, i64], ctypes.c_double),
+               "pio_out_size": ([], i64), "pio_book_size": ([], i64), "pio_book_offset": ([ctypes.c_int], i64),
+               "pio_effort0": ([ctypes.c_char_p, i64], ctypes.c_double),
                "pio_attach_book": ([vp, ctypes.POINTER(Book)], None),
                "book_apply": ([ctypes.POINTER(Book), ctypes.c_int32, ctypes.c_uint32, ctypes.c_double, i64], i64)}
         declare(lib, sig)
@@ -88,6 +91,10 @@ def load() -> ctypes.CDLL:
             if getattr(lib, name)() != ctypes.sizeof(mirror):
                 raise NativeUnavailable(f"plantio.c {name}() {getattr(lib, name)()} != the ctypes mirror's "
                                         f"{ctypes.sizeof(mirror)} (RING or MAX_CMDS differ?)")
+        offsets = [lib.pio_book_offset(i) for i in range(len(Book._fields_) + 1)]
+        mirror = [getattr(Book, name).offset for name, _ in Book._fields_] + [-1]
+        if offsets != mirror:
+            raise NativeUnavailable(f"plantio.c pio_book_t's field offsets {offsets} != the ctypes Book's {mirror}")
         _LIB = lib
     return _LIB
 

@@ -25,6 +25,7 @@
 #include <rmw/serialized_message.h>
 #include <errno.h>
 #include <math.h>
+#include <stddef.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
@@ -71,7 +72,7 @@ typedef struct {
   rcl_publisher_t *pub_state; rcl_serialized_message_t m_state;  /* true_state (pio_attach_state) */
   uint8_t state[256]; size_t off_state[3];
   pio_out_t *out;
-  pio_book_t *book;                   /* NULL: the caller queues what was taken */
+  pio_book_t *book;                   /* NULL: nothing is queued or counted (the caller attaches one) */
 } pio_t;
 
 static int64_t mono_ns(void) { struct timespec t; clock_gettime(CLOCK_MONOTONIC, &t); return t.tv_sec * NS + t.tv_nsec; }
@@ -120,7 +121,7 @@ int64_t book_apply(pio_book_t *b, int32_t sec, uint32_t nsec, double current, in
     b->warm_answers += current == current;
     return -1;
   }
-  b->commands++;
+  __atomic_fetch_add(&b->commands, 1, __ATOMIC_RELEASE);
   const int64_t P = b->period_ns;
   int64_t j = floor_div((int64_t)sec * NS + nsec - b->t0_wall_ns + P / 2, P);
   if (j < 0) return -1;  /* a late answer to the warm-up: never applied */
@@ -140,7 +141,7 @@ int64_t book_apply(pio_book_t *b, int32_t sec, uint32_t nsec, double current, in
     if (transport > b->late_max) b->late_max = transport;
   }
   b->flags[j % RING] = 1;
-  b->answered++;
+  __atomic_fetch_add(&b->answered, 1, __ATOMIC_RELEASE);  /* the executor reads it without the GIL */
   return j;
 }
 
@@ -246,7 +247,7 @@ int pio_cycle(pio_t *h, int64_t wake_ns, int64_t deadline_ns, int64_t stall_ns, 
   o->pub0_ns = now;
   rcl_publish_serialized_message(h->pub, &h->m_gap, NULL);
   o->pub1_ns = mono_ns();
-  if (h->book) h->book->published++;
+  if (h->book) __atomic_fetch_add(&h->book->published, 1, __ATOMIC_RELEASE);  /* before its answer */
   return wait_command(h, (int64_t)sec * NS + nsec, until_ns);
 }
 
@@ -264,6 +265,19 @@ int pio_state(pio_t *h, int32_t sec, uint32_t nsec, double x_m, double v_m_s, do
 /* The structures' sizes (plant_native.load checks them against the ctypes mirrors). */
 int64_t pio_out_size(void) { return (int64_t)sizeof(pio_out_t); }
 int64_t pio_book_size(void) { return (int64_t)sizeof(pio_book_t); }
+
+/* The offset of pio_book_t's i-th field, in declaration order; -1 past the last. */
+int64_t pio_book_offset(int i) {
+  static const size_t off[] = {
+    offsetof(pio_book_t, started), offsetof(pio_book_t, k), offsetof(pio_book_t, t0_ns),
+    offsetof(pio_book_t, t0_wall_ns), offsetof(pio_book_t, period_ns), offsetof(pio_book_t, late_ns),
+    offsetof(pio_book_t, substeps), offsetof(pio_book_t, sim_per_wall), offsetof(pio_book_t, published),
+    offsetof(pio_book_t, commands), offsetof(pio_book_t, answered), offsetof(pio_book_t, unmatched),
+    offsetof(pio_book_t, warm_answers), offsetof(pio_book_t, late_commands), offsetof(pio_book_t, late_max),
+    offsetof(pio_book_t, runts), offsetof(pio_book_t, lat_n), offsetof(pio_book_t, lat), offsetof(pio_book_t, flags),
+    offsetof(pio_book_t, sim), offsetof(pio_book_t, command), offsetof(pio_book_t, substep)};
+  return i < 0 || i >= (int)(sizeof off / sizeof off[0]) ? -1 : (int64_t)off[i];
+}
 
 /* The command parser alone (tests/test_native.py against cdr.unpack_command). */
 double pio_effort0(const uint8_t *b, int64_t len) { return len < 12 ? NAN : effort0(b, (size_t)len); }
