@@ -304,7 +304,10 @@ def test_realtime_1khz_every_sample_published_and_answered(nodes, probe, tmp_pat
     Three consecutive ~5 s windows of one run: in each, the samples the plant published plus the
     ones its stall skips dropped fill the wall-clock schedule (a slot neither published nor
     skipped would be a sample lost by the loop), answers never exceed publications and the loop
-    keeps answering. Rates and latencies are figures, printed here and measured by gimc bench
+    keeps answering, and the answers never outrun the samples: a window's answers are at most its
+    samples plus those still unanswered at its start (late answers to a window's last samples
+    land in the next: seen in a clean-clone run, 5001 answers to 4999 samples after 2 were left
+    unanswered). Rates and latencies are figures, printed here and measured by gimc bench
     (on these shared 2-core machines a window at 99.9 % is usual, but a VM stall of 0.1-0.3 s is
     not a defect of the loop)."""
     rt = ("-p", "rt_priority:=20", "-p", f"hot_path:={hot_path}")  # both nodes: both paths in turn
@@ -325,7 +328,8 @@ def test_realtime_1khz_every_sample_published_and_answered(nodes, probe, tmp_pat
         published = b["published"] - a["published"]
         skipped = round(b["stall_skipped_ms"] - a["stall_skipped_ms"])
         windows.append({"wall_s": wall, "expected": wall / 1e-3, "published": published, "stall_skipped": skipped,
-                        "answered": b["answered"] - a["answered"], "unmatched": b["unmatched"],
+                        "answered": b["answered"] - a["answered"], "unanswered_at_start": a["published"] - a["answered"],
+                        "unmatched": b["unmatched"],
                         "late_ticks": b["late_ticks"] - a["late_ticks"],
                         "plant_latency_p50_us": b["latency_p50_us"], "plant_latency_p99_us": b["latency_p99_us"],
                         "plant_latency_max_us": b["latency_max_us"]})
@@ -342,7 +346,8 @@ def test_realtime_1khz_every_sample_published_and_answered(nodes, probe, tmp_pat
         # instants and the counters' agree to a few ms (a stall of the executor moves both)
         slots = w["published"] + w["stall_skipped"]
         assert abs(slots - w["expected"]) <= 0.01 * w["expected"] + 20, figures
-        assert 0 < w["answered"] <= w["published"] + 1, figures  # + the sample in flight at a snapshot
+        assert w["unanswered_at_start"] >= 0, figures  # a snapshot never shows an answer before its sample
+        assert 0 < w["answered"] <= w["published"] + w["unanswered_at_start"], figures
     _, last = probe.diag["/plant_sim"][n0 + 15]
     assert last["hot_path"] == c["hot_path"] == last["simulator"] == hot_path, (last, c)  # no silent fallback
     assert last["answered"] <= last["published"], figures  # totals: never an answer before its sample
