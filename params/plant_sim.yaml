@@ -40,5 +40,5 @@
     scenario_file: ''
     # an int in [0, 99]: SCHED_FIFO priority of the 1 kHz loop thread (0: normal; refused without CAP_SYS_NICE / an rtprio limit: then a WARN and normal scheduling)
     rt_priority: 50
-    # one of 'native', 'python': real time: the sleep -> publish -> wait of each sample: 'native' (one C call without the GIL, gimc_ros/ros/plantio.c, built with gcc on first use; if it cannot be, a WARN and 'python') or 'python'; 'native' also integrates the simulator in C (gimc_ros/ros/simstep.c, checked bit-identical to the Python at load; diagnostics key 'simulator'); lockstep runs 'python'
+    # one of 'native', 'python': real time: the samples' sleep -> publish -> wait -> integrate -> measure: 'native' (whole samples in one C call without the GIL, gimc_ros/ros/plantio.c pio_run, handing back to Python only the samples that need it, /diagnostics loop_handbacks; built with gcc on first use; if it cannot be, a WARN and 'python') or 'python'; 'native' integrates the simulator in C (gimc_ros/ros/simstep.c, checked bit-identical to the Python at load; diagnostics key 'simulator'); lockstep runs 'python'
     hot_path: native

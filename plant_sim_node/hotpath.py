@@ -1,13 +1,15 @@
 """The plant's per-sample I/O: publish the gap on t_k, wait for the command, apply it.
 
 Two paths with one timing model. ``hot_path: native`` (the real-time default):
-:class:`gimc_ros.ros.plant_native.PlantIO` sleeps, publishes and waits in one C call without the
-GIL, and queues each command in the C simulator
-(:class:`gimc_ros.ros.sim_native.NativeMaglev`) as it takes it, counting it in the shared
-:class:`~gimc_ros.ros.plant_native.Book` (plantio.c ``book_apply``); ``true_state`` goes out from
-C too. ``python`` (and lockstep): :class:`gimc_ros.ros.hotpath.HotReader`/``HotWriter`` and
+:meth:`gimc_ros.ros.plant_native.PlantIO.run` runs whole samples in one C call without the GIL
+(plantio.c ``pio_run``: sleep, publish, wait, record, integrate, measure), and queues each
+command in the C simulator (:class:`gimc_ros.ros.sim_native.NativeMaglev`) as it takes it,
+counting it in the shared :class:`~gimc_ros.ros.plant_native.Book` (``book_apply``);
+``true_state`` goes out from C too. It hands back to :meth:`PlantHotPath._sample_run` only at
+the samples that need Python (a parameter change, a scenario event, a contact, a stall, ...).
+``python`` (and lockstep): :class:`gimc_ros.ros.hotpath.HotReader`/``HotWriter`` and
 :class:`gimc_ros.sim.ticks.TickSchedule`, and :meth:`PlantHotPath._apply` does the same in
-Python, in the same Book. Either way the node integrates the next sample right after.
+Python, in the same Book, and the node integrates the next sample right after.
 """
 from __future__ import annotations
 
@@ -15,16 +17,19 @@ import struct
 import time
 
 from gimc_ros.ros.cdr import unpack_command
-from gimc_ros.ros.plant_native import RING, STALLED
+from gimc_ros.ros.plant_native import RING, RUN_DONE, RUN_EVENTS, RUN_STALLED, STALLED
 
 NS = 1_000_000_000
 LATE_EVERY = 10  #: late_command events: at most one per this many samples (the largest since the last)
+#: the --stats-out probes, per sample (the order of plantio.c's P_* names)
+PROBES = ("slot", "late", "lat", "pub", "rtt", "apply")
 
 
 class PlantHotPath:
     """Mixed into :class:`plant_sim_node.node.PlantSimNode` (its loop thread)."""
 
     io = None  #: the PlantIO, when hot_path is native (real time) and it loaded
+    handbacks = 0  #: pio_run calls (each returns when a sample needs Python): /diagnostics loop_handbacks
 
     def _init_io(self) -> None:
         """At construction: the native I/O, or a WARN and the Python path (the reason logged)."""
@@ -47,12 +52,40 @@ class PlantHotPath:
         b.t0_ns, b.t0_wall_ns, b.started = self.ticks.t0_ns, self._t0_wall, 1
 
     # ---------------------------------------------------------------- one real-time sample
-    def _sample_native(self, k: int, gap: float) -> bool:
-        """Once per sample: sleep, publish sample k on t_k, wait for its command and queue every
-        command taken (one C call), then true_state if due (C). False if rclpy shut down under
-        the call."""
+    def _sample_run(self, k: int, gap: float) -> bool:
+        """Sample k (its gap measured) and the samples after it that need no Python, in one C
+        call (plantio.c pio_run: each integrated, measured, published, answered and recorded as
+        :meth:`_sample` and :meth:`_sample_native` do). The rare ones come back: a sample after
+        a queued change, a scenario event, the noise block's end or a late command (Python runs
+        the next), a contact event (Python measures that sample), a stall (Python runs that
+        sample). Returns after the last sample done, as the other paths do."""
+        run, ticks, sim, trace = self.run, self.ticks, self.sim, self.trace
+        while True:
+            stop_k = self.schedule.next_k if self.n_samples is None else min(self.schedule.next_k, self.n_samples)
+            run.enter(ticks, sim, stop_k, self._late_post_k, trace)
+            rc = self.io.run(gap)
+            run.leave(ticks, sim, trace)
+            self.handbacks += 1
+            k = ticks.k
+            if rc == RUN_DONE:
+                self._after_command(k)
+                return True
+            if rc == RUN_EVENTS:
+                gap = self._sample(k, integrated=True)
+            elif rc == RUN_STALLED:
+                skip = ticks.woke(self.io.out.woke_ns)
+                stall = ticks.over_ns
+                self._stalled(skip)
+                return self._sample_native(k, run.gap, stall)
+            else:
+                return False
+
+    def _sample_native(self, k: int, gap: float, stall: int = 0) -> bool:
+        """Once per sample after a stall (pio_run hands it back): sleep, publish sample k on
+        t_k, wait for its command and queue every command taken (one C call), then true_state if
+        due (C). ``stall``: how late the wake-up was, if it was a stall (then the lateness
+        recorded). False if rclpy shut down under the call."""
         io, ticks, out, P = self.io, self.ticks, self.io.out, self.period_ns
-        stall = 0  # how late the wake-up was, if it was a stall (then the lateness recorded)
         while True:
             dl = ticks.deadline_ns(k)
             s, ns = divmod(self._t0_wall + k * P, NS)
@@ -105,14 +138,16 @@ class PlantHotPath:
                          "late_s": self.ticks.over_ns * 1e-9, "skipped_s": skip * 1e-9})
 
     def _record_lateness(self, k: int, late: int) -> None:
-        """Once per sample: publish lateness statistics."""
+        """Once per sample (Python path; plantio.c record_late on the native one): the wake-up
+        lateness record."""
         self._late.put(late)
         if "late" in self.probe:
             self.probe["late"].put(k, late)
+        r = self.run
         if late > self.period_ns // 2:
-            self.late_ticks += 1
-        if late > self.max_lateness_ns:
-            self.max_lateness_ns, self.max_lateness_k = late, k
+            r.late_ticks += 1
+        if late > r.max_late_ns:
+            r.max_late_ns, r.max_late_k = late, k
 
     def _probe_commands(self, k: int) -> None:
         """Once per sample with --stats-out (native path): the probes of the first answers C

@@ -7,10 +7,11 @@ sleeps to each absolute deadline (:class:`gimc_ros.sim.ticks.TickSchedule`, adap
 publishes the gap as serialised CDR on t_k sharp, waits on the command subscription (a wait set of
 its own) until the command that echoes t_k arrives, applies it with its arrival offset plus the
 injected ``delay_s`` (the timing model of :func:`gimc_ros.sim.closedloop.simulate`), and then
-integrates the next sample. With ``hot_path: native`` the sleep, publish and wait are one C call
-(:mod:`gimc_ros.ros.plant_native`). The executor thread serves parameters, ``~/reset`` and
-/diagnostics and sleeps otherwise: the two threads do not pass the GIL per sample. Parameter
-changes are queued and applied by the loop at a sample boundary.
+integrates the next sample. With ``hot_path: native`` whole samples run in one C call, which
+hands back only the samples that need Python (:mod:`gimc_ros.ros.plant_native`, ``pio_run``).
+The executor thread serves parameters, ``~/reset`` and /diagnostics and sleeps otherwise: the
+two threads do not pass the GIL per sample. Parameter changes are queued and applied by the loop
+at a sample boundary.
 
 ``timing: lockstep``: sample k+1 only once the command for sample k arrived (or
 ``lockstep_timeout_s``, counted), applied with ``lockstep_latency_s``; stamps are the scheduled
@@ -34,11 +35,10 @@ from std_srvs.srv import Trigger
 from gimc_ros.control.plant import NOMINAL, TS_S
 from gimc_ros.control.stepper import LATE_COMMAND_S
 from gimc_ros.ros.cdr import RangePacker, StatePacker
-from gimc_ros.ros.diagnostics import Ring
 from gimc_ros.ros.hotpath import HotReader, HotWriter
 from gimc_ros.ros.outbox import Outbox
 from gimc_ros.ros.params import ValidatedNode
-from gimc_ros.ros.plant_native import Book, BookRing
+from gimc_ros.ros.plant_native import Book, BookRing, Run, RunRing
 from gimc_ros.ros.process import (
     RunProbe,
     has_guard_conditions,
@@ -56,7 +56,7 @@ from gimc_ros.sim.simulator import SUBSTEPS, MaglevSimulator, SimConfig
 from gimc_ros.sim.ticks import TickSchedule
 from gimc_ros.sim.trace import PLANT_COLUMNS, SampleTrace
 
-from .hotpath import LATE_EVERY, RING, PlantHotPath
+from .hotpath import LATE_EVERY, PROBES, RING, PlantHotPath
 from .scenario import PlantScenario
 from .startup import PlantStartup
 from .status import PlantStatus
@@ -124,6 +124,7 @@ class PlantSimNode(PlantHotPath, PlantStartup, PlantScenario, PlantStatus, Valid
 
                 sim = NativeMaglev(config)
                 self.io.attach_book(self.book, sim)
+                self.io.attach_run(self.run, sim)
                 return sim
             except Exception as e:  # noqa: BLE001 - NativeUnavailable, or a build error: say why, run Python
                 self.get_logger().warning(f"native simulator step unavailable, the Python path runs instead: {e}")
@@ -133,7 +134,7 @@ class PlantSimNode(PlantHotPath, PlantStartup, PlantScenario, PlantStatus, Valid
 
     def _init_probes(self, probe: bool) -> None:
         cap = self.n_samples if self.n_samples is not None else 600 * NS // self.period_ns
-        names = ("slot", "late", "lat", "pub", "rtt", "apply") if probe else ()
+        names = PROBES if probe else ()
         #: --stats-out, per sample: its slot of the wall-clock schedule (k + skipped periods), and
         #: (ns) tick lateness, t_k -> command taken, the gap publish call, publish -> command
         #: taken, unpack + apply
@@ -148,10 +149,11 @@ class PlantSimNode(PlantHotPath, PlantStartup, PlantScenario, PlantStatus, Valid
         self._flags = b.flags  # a view of the Book's
         self._lat = BookRing(b)  # command transport latency (arrival - t_k), ns
         self.timeouts = 0
-        self.late_ticks = 0  # realtime: ticks that woke more than Ts/2 after their deadline
-        self.max_lateness_ns = 0
-        self.max_lateness_k = -1
-        self._late = Ring(RING)  # realtime: wake-up lateness of each tick, ns
+        #: the native sample loop's state (plantio.c pio_run), and the wake-up lateness record of
+        #: both paths: late_ticks (woke more than Ts/2 after the deadline), max_late_ns/_k, the ring
+        self.run = Run.for_schedule(self.ticks, self.v["true_state_every"], LATE_EVERY)
+        self.run.bind_outputs(self.probe, PROBES, self.trace)
+        self._late = RunRing(self.run)  # realtime: wake-up lateness of each tick, ns
         self._t0_wall = 0
         self._wall_minus_mono = 0
         self._ev_i = 0
@@ -169,11 +171,13 @@ class PlantSimNode(PlantHotPath, PlantStartup, PlantScenario, PlantStatus, Valid
         for p in params:
             if p.name in RUNTIME:
                 self._pending.append((p.name, float(p.value)))
+                self.run.poke = 1  # the native loop hands the next sample to Python
             elif p.name == "lockstep_latency_s":
                 self.lockstep_latency_s = float(p.value)
 
     def _on_reset(self, request, response):
         self._reset_requested = True
+        self.run.poke = 1
         response.success = True
         response.message = "ball back at X, at rest, from the next sample"
         return response
@@ -216,7 +220,7 @@ class PlantSimNode(PlantHotPath, PlantStartup, PlantScenario, PlantStatus, Valid
             time.sleep(START_LEAD_S)
         self.ticks.start(t0)
         self._sync_book()  # started: commands count from here
-        one = self._sample_lockstep if self.lockstep else self._sample_native if self.io else self._sample_python
+        one = self._sample_lockstep if self.lockstep else self._sample_run if self.io else self._sample_python
         k, gap = 0, self._sample(0)
         while not self._stop.is_set() and one(k, gap):
             self.ticks.advance()
@@ -240,10 +244,14 @@ class PlantSimNode(PlantHotPath, PlantStartup, PlantScenario, PlantStatus, Valid
         self._publish_state()
         return True
 
-    def _sample(self, k: int) -> float:
-        """Once per sample: integrate [t_{k-1}, t_k], apply queued changes, measure sample k."""
+    def _sample(self, k: int, integrated: bool = False) -> float:
+        """Once per sample (on the native path, the samples pio_run hands back): integrate
+        [t_{k-1}, t_k] (unless C has: ``integrated``), apply queued changes, measure sample k."""
         sim = self.sim
-        if k > 0:
+        self.run.poke = 0  # before the queue is read: a change queued meanwhile pokes again
+        if integrated:
+            sim._drain_events()
+        elif k > 0:
             sim.advance()
         if k >= self.schedule.next_k:  # the scenario file's events of this sample (rare)
             for name, value in self.schedule.pop_due(k):
@@ -276,6 +284,7 @@ class PlantSimNode(PlantHotPath, PlantStartup, PlantScenario, PlantStatus, Valid
         """Ask the process to shut down (set by main to its stop event)."""
 
     def stop(self) -> None:
+        self.run.stop = 1  # the native loop hands back at the end of its sample
         self._stop.set()
         self._thread.join(timeout=2.0)
         if self.io is not None and not self._thread.is_alive():  # never under a running C call

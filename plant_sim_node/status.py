@@ -29,21 +29,21 @@ class PlantStatus:
 
     def stats(self) -> dict:
         """Snapshot for /diagnostics (executor thread; copies, never blocks the loop)."""
-        sim = self.sim
-        b = self.book
+        sim, b, r = self.sim, self.book, self.run
+        wake = r if self.io else self.ticks  # the native loop's schedule lives in the Run while C runs
         answered = b.answered  # read before published, and keep the two reads adjacent: C counts a
         # sample before its answer, so answered <= published holds in the snapshot while the loop
         # runs without the GIL
         d = {"published": b.published, "commands": b.commands, "answered": answered,
-             "unmatched": b.unmatched, "timeouts": self.timeouts, "late_ticks": self.late_ticks,
+             "unmatched": b.unmatched, "timeouts": self.timeouts, "late_ticks": r.late_ticks,
              "late_commands": b.late_commands, "runt_commands": b.runts,
              "stall_skips": self.ticks.skips, "stall_skipped_ms": self.ticks.skipped_ns * 1e-6,
-             "max_tick_lateness_us": self.max_lateness_ns * 1e-3, "max_tick_lateness_sample": self.max_lateness_k,
+             "max_tick_lateness_us": r.max_late_ns * 1e-3, "max_tick_lateness_sample": r.max_late_k,
              "t_sim_s": sim.t_s, "gap_m": sim.gap_m, "contact": sim.contact or "none",
              "saturated_commands": sim.saturated_commands, "timing": self.timing, "mass_kg": sim.mass_kg,
              "delay_s": sim.delay_s, "hot_path": "native" if self.io else "python",
              "simulator": "python" if type(sim) is MaglevSimulator else "native",
-             "wake_lead_us": self.ticks.lead_ns * 1e-3, "wake_spin_us": self.ticks.spin_ns * 1e-3}
+             "loop_handbacks": self.handbacks, "wake_lead_us": wake.lead_ns * 1e-3, "wake_spin_us": wake.spin_ns * 1e-3}
         late = percentiles_us(self._late.latest(1000))
         lat = percentiles_us(self._lat.since_last())
         d.update({"tick_lateness_p50_us": late["p50"], "tick_lateness_p99_us": late["p99"],

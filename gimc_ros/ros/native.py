@@ -16,6 +16,7 @@ import ctypes
 import glob
 import hashlib
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -75,9 +76,23 @@ def _build(out: Path, source: Path) -> None:
         raise NativeUnavailable(f"gcc exited {r.returncode}: {r.stderr.strip()[-1500:]}")
 
 
+def _text_of(source: Path, seen: set | None = None) -> bytes:
+    """The source and, recursively, the local headers it includes (``#include "name"``): what
+    the build depends on, so a changed header rebuilds."""
+    seen = set() if seen is None else seen
+    seen.add(source)
+    text = source.read_bytes()
+    for m in re.finditer(rb'^#include "([^"]+)"', text, re.M):
+        dep = source.with_name(m.group(1).decode())
+        if dep not in seen:
+            text += _text_of(dep, seen)
+    return text
+
+
 def library_path(source: Path = SOURCE) -> Path:
-    """Where the built library of this source and interpreter lives (built by :func:`load`)."""
-    key = hashlib.sha1(source.read_bytes() + sys.prefix.encode() + sys.version.encode()).hexdigest()[:16]
+    """Where the built library of this source (and its local headers) and interpreter lives
+    (built by :func:`load`)."""
+    key = hashlib.sha1(_text_of(source) + sys.prefix.encode() + sys.version.encode()).hexdigest()[:16]
     cache = Path(os.environ.get("GIMC_NATIVE_CACHE") or Path.home() / ".cache" / "gimc_ros")
     return cache / f"{source.stem}-{key}.so"
 

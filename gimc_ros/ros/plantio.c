@@ -13,6 +13,14 @@
  * PIO_STALLED before anything is published: the caller moves its schedule on and calls again
  * with the new deadline and stamp.
  *
+ * pio_run() runs whole samples (issue 10: the plant's CPU): after sample k's cycle, it records
+ * the sample (lateness, probes, trace row, true_state), integrates the next (simstep.c ms_advance
+ * through a pointer) and measures it (the simulator's seeded noise block), sample after sample,
+ * as plant_sim_node's _sample and _sample_native do, in their order. It hands back to Python at
+ * a sample that needs it: a parameter change or reset queued (``poke``), a scenario event or the
+ * run's end (``stop_k``), the noise block used up, a late command to announce, a contact event,
+ * a stall, a stop. tests/test_plant_run.py holds its rules to the Python's.
+ *
  * pio_state() publishes the monitoring stream true_state (a serialised sensor_msgs/JointState
  * template, gimc_ros/ros/cdr.py StatePacker: stamp and three values patched); the caller calls
  * it after pio_cycle, so that it never delays a command.
@@ -31,12 +39,15 @@
 #include <string.h>
 #include <time.h>
 
+#include "simstep.h"
+
 #define NS 1000000000LL
 #define MAX_CMDS 32
 #define RING 4096 /* plant_native.py RING */
 #define JS_SIZE 60
 #define JS_OFF_EFFORT 52
 enum { PIO_OK = 0, PIO_STALLED = 1, PIO_STOPPED = -3 };
+enum { RUN_DONE = 0, RUN_STALLED = 1, RUN_EVENTS = 2 };  /* pio_run: why it handed back */
 
 /* What one call took and measured (a ctypes Structure on the Python side: plant_native.Out). */
 typedef struct {
@@ -74,6 +85,26 @@ typedef struct {
   pio_out_t *out;
   pio_book_t *book;                   /* NULL: nothing is queued or counted (the caller attaches one) */
 } pio_t;
+
+/* The real-time sample loop's state (a ctypes Structure: plant_native.Run). The schedule is
+ * gimc_ros/sim/ticks.py TickSchedule's, copied in before pio_run and back after; the sample
+ * step's parameters are set by the caller on entry (they change only in samples Python runs);
+ * the lateness record, the probes and the trace rows are written by both paths. */
+typedef struct {
+  int64_t t0_ns, k, lead_ns, spin_ns, over_ns, skipped_ns;             /* the schedule (copied) */
+  int64_t period_ns, lead_min, lead_max, lead_up, lead_down, spin_budget_ns, stall_ns, cutoff_ns, adapt;  /* set once */
+  ms_t *sim;                                                           /* the simulator (simstep.c) */
+  void (*advance)(ms_t *, int64_t, double, double);                   /* simstep.c ms_advance */
+  double k_m, g0, sensor_gain, sensor_bias_m, noise_std_m, gap_min_m, gap_max_m;
+  const double *noise; int64_t noise_n, noise_i;                       /* the simulator's noise block */
+  int64_t stop_k, state_every, late_every, late_post_k;                /* hand back before stop_k, ... */
+  int64_t stop, poke;                 /* set by other threads: stop, or a parameter change or reset queued */
+  double gap;                         /* RUN_STALLED: sample k's measured gap */
+  int64_t late_n, late_ticks, max_late_ns, max_late_k;                 /* the wake-up lateness record */
+  int64_t late[RING];
+  double *probe[6]; int64_t probe_cap;   /* --stats-out (NULL: none): slot, late, lat, pub, rtt, apply */
+  int64_t *tr_keys, *tr_stamps; double *tr_values; int64_t tr_cap, tr_n;  /* --trace-out (NULL: none) */
+} pio_run_t;
 
 static int64_t mono_ns(void) { struct timespec t; clock_gettime(CLOCK_MONOTONIC, &t); return t.tv_sec * NS + t.tv_nsec; }
 
@@ -262,9 +293,100 @@ int pio_state(pio_t *h, int32_t sec, uint32_t nsec, double x_m, double v_m_s, do
   return 0;
 }
 
+/* ---------------------------------------------------------------- the sample loop (pio_run) */
+enum { P_SLOT, P_LATE, P_LAT, P_PUB, P_RTT, P_APPLY };  /* r->probe[]: plant_sim_node's probe names */
+
+/* Once per sample: TickSchedule.woke for the wake-up at now_ns of sample r->k, when it was no
+ * stall: the lead tracks the p95 of the sleeps' lateness, within the busy-wait budget. 1 if it
+ * was a stall (only over_ns set: the caller's TickSchedule skips). */
+int pio_tick_woke(pio_run_t *r, int64_t now_ns) {
+  int64_t over = now_ns - (r->t0_ns + r->k * r->period_ns);
+  r->over_ns = over;
+  if (over > r->stall_ns) return 1;
+  if (r->adapt) {
+    r->spin_ns += ((over < 0 ? -over : 0) - r->spin_ns) >> 6;  /* an arithmetic shift, as Python's >> */
+    int64_t lead = r->lead_ns + (over > 0 && r->spin_ns <= r->spin_budget_ns ? r->lead_up : -r->lead_down);
+    r->lead_ns = lead < r->lead_min ? r->lead_min : (lead > r->lead_max ? r->lead_max : lead);
+  }
+  return 0;
+}
+
+/* Once per sample: MaglevSimulator.measure (sensor_gain x gap + bias + noise, clamped to the
+ * sensor's range), the noise from the simulator's block (the caller refills it: RUN_DONE). */
+double pio_measure(pio_run_t *r) {
+  double y = r->sensor_gain * r->sim->gap_m + r->sensor_bias_m + r->noise_std_m * r->noise[r->noise_i++];
+  return y < r->gap_min_m ? r->gap_min_m : (y > r->gap_max_m ? r->gap_max_m : y);
+}
+
+static void probe_put(pio_run_t *r, int which, int64_t i, double v) {
+  if (i >= 0 && i < r->probe_cap) r->probe[which][i] = v;
+}
+
+/* Once per sample: PlantHotPath._record_lateness (the Python path writes the same fields). */
+static void record_late(pio_run_t *r, int64_t k, int64_t late) {
+  r->late[r->late_n % RING] = late;
+  __atomic_store_n(&r->late_n, r->late_n + 1, __ATOMIC_RELEASE);  /* the executor reads the ring */
+  if (r->probe[P_LATE]) probe_put(r, P_LATE, k, (double)late);
+  if (late > r->period_ns / 2) r->late_ticks++;
+  if (late > r->max_late_ns) { r->max_late_ns = late; r->max_late_k = k; }
+}
+
+/* Once per run of samples (real time, native): sample r->k's cycle (its gap measured by the
+ * caller), then sample after sample while none needs Python, each integrated (ms_advance),
+ * measured, published, answered and recorded here as plant_sim_node's _sample and
+ * _sample_native do it, in their order. Hands back RUN_DONE at the end of sample r->k when the
+ * next needs Python (stop, a queued change or reset, stop_k, the noise block used up, a late
+ * command to announce); RUN_EVENTS right after integrating sample r->k (a contact event: Python
+ * measures that sample); RUN_STALLED when sample r->k woke stalled (nothing published; r->gap
+ * its gap); or a negative pio_cycle error. */
+int pio_run(pio_t *h, pio_run_t *r, double gap) {
+  pio_out_t *o = h->out;
+  pio_book_t *b = h->book;
+  ms_t *s = r->sim;
+  if (!h->ready || !b || !s || !r->advance || r->state_every < 1) return -1;
+  const int64_t P = b->period_ns;
+  for (int64_t k = r->k;;) {
+    const int64_t dl = r->t0_ns + k * P, stamp = b->t0_wall_ns + k * P;
+    const int32_t sec = (int32_t)(stamp / NS);
+    const uint32_t nsec = (uint32_t)(stamp % NS);
+    int rc = pio_cycle(h, dl - r->lead_ns, dl, r->stall_ns, sec, nsec, (float)gap, dl + P - r->cutoff_ns);
+    if (rc == PIO_STALLED) { r->gap = gap; return RUN_STALLED; }
+    pio_tick_woke(r, o->woke_ns);
+    if (rc < 0) return rc;
+    if (r->probe[0]) {  /* _sent and _probe_commands */
+      probe_put(r, P_PUB, k, (double)(o->pub1_ns - o->pub0_ns));
+      probe_put(r, P_SLOT, k, (double)(k + r->skipped_ns / P));
+      for (int64_t i = 0; i < o->n; i++) {
+        int64_t j = o->first_j[i];
+        if (j < 0) continue;
+        probe_put(r, P_LAT, j, (double)(o->arrival_ns[i] - (r->t0_ns + j * P)));
+        probe_put(r, P_APPLY, j, (double)(o->applied_ns[i] - o->arrival_ns[i]));
+        if (j == k) probe_put(r, P_RTT, j, (double)(o->arrival_ns[i] - o->pub0_ns));
+      }
+    }
+    if (k % r->state_every == 0) pio_state(h, sec, nsec, s->gap_m, s->vel_m_s, s->current_A);
+    record_late(r, k, o->pub0_ns - dl);
+    if (r->tr_keys && r->tr_n < r->tr_cap) {  /* the trace row: the state at t_k */
+      int64_t i = r->tr_n++;
+      r->tr_keys[i] = k; r->tr_stamps[i] = stamp;
+      r->tr_values[3 * i] = gap; r->tr_values[3 * i + 1] = s->gap_m; r->tr_values[3 * i + 2] = s->current_A;
+    }
+    if (__atomic_load_n(&r->stop, __ATOMIC_ACQUIRE) || __atomic_load_n(&r->poke, __ATOMIC_ACQUIRE) ||
+        k + 1 >= r->stop_k || r->noise_i >= r->noise_n || (b->late_max && k - r->late_post_k >= r->late_every))
+      return RUN_DONE;
+    r->k = ++k;  /* the next sample: integrate [t_{k-1}, t_k], then measure it */
+    r->advance(s, b->substeps, r->k_m, r->g0);
+    if (s->n_events) return RUN_EVENTS;
+    gap = pio_measure(r);
+    b->flags[k % RING] = 0;
+    b->k = k;
+  }
+}
+
 /* The structures' sizes (plant_native.load checks them against the ctypes mirrors). */
 int64_t pio_out_size(void) { return (int64_t)sizeof(pio_out_t); }
 int64_t pio_book_size(void) { return (int64_t)sizeof(pio_book_t); }
+int64_t pio_run_size(void) { return (int64_t)sizeof(pio_run_t); }
 
 /* The offset of pio_book_t's i-th field, in declaration order; -1 past the last. */
 int64_t pio_book_offset(int i) {
@@ -276,6 +398,20 @@ int64_t pio_book_offset(int i) {
     offsetof(pio_book_t, warm_answers), offsetof(pio_book_t, late_commands), offsetof(pio_book_t, late_max),
     offsetof(pio_book_t, runts), offsetof(pio_book_t, lat_n), offsetof(pio_book_t, lat), offsetof(pio_book_t, flags),
     offsetof(pio_book_t, sim), offsetof(pio_book_t, command), offsetof(pio_book_t, substep)};
+  return i < 0 || i >= (int)(sizeof off / sizeof off[0]) ? -1 : (int64_t)off[i];
+}
+
+/* The offset of pio_run_t's i-th field, in declaration order; -1 past the last. */
+int64_t pio_run_offset(int i) {
+#define O(f) offsetof(pio_run_t, f)
+  static const size_t off[] = {
+    O(t0_ns), O(k), O(lead_ns), O(spin_ns), O(over_ns), O(skipped_ns), O(period_ns), O(lead_min), O(lead_max),
+    O(lead_up), O(lead_down), O(spin_budget_ns), O(stall_ns), O(cutoff_ns), O(adapt), O(sim), O(advance), O(k_m),
+    O(g0), O(sensor_gain), O(sensor_bias_m), O(noise_std_m), O(gap_min_m), O(gap_max_m), O(noise), O(noise_n),
+    O(noise_i), O(stop_k), O(state_every), O(late_every), O(late_post_k), O(stop), O(poke), O(gap), O(late_n),
+    O(late_ticks), O(max_late_ns), O(max_late_k), O(late), O(probe), O(probe_cap), O(tr_keys), O(tr_stamps),
+    O(tr_values), O(tr_cap), O(tr_n)};
+#undef O
   return i < 0 || i >= (int)(sizeof off / sizeof off[0]) ? -1 : (int64_t)off[i];
 }
 

@@ -72,14 +72,18 @@ class NativeMaglev(MaglevSimulator):
     def advance(self, n_substeps: int = SUBSTEPS) -> None:
         """Once per sample: integrate ``n_substeps`` steps of 0.1 ms in C (k/m and g + F_d/m
         computed here, as :meth:`MaglevSimulator.advance` computes them)."""
-        p = self.p
-        k_m, g0 = self.coil_gain * p.k_Nm2_A2 / self.mass_kg, G_M_S2 + self.force_disturbance_N / self.mass_kg
+        k_m, g0 = self.forces()
         while n_substeps > 0:  # at most one event a substep: drained before the C buffer can fill
             m = n_substeps if n_substeps < MAX_EVENTS else MAX_EVENTS
             self._adv(self._ps, m, k_m, g0)
             if self._s.n_events:
                 self._drain_events()
             n_substeps -= m
+
+    def forces(self) -> tuple[float, float]:
+        """k/m and g + F_d/m of (9), as :meth:`MaglevSimulator.advance` computes them (also for
+        plantio.c's sample loop, which calls ms_advance itself)."""
+        return self.coil_gain * self.p.k_Nm2_A2 / self.mass_kg, G_M_S2 + self.force_disturbance_N / self.mass_kg
 
     def command(self, current_A: float, latency_s: float = 0.0) -> None:
         """Once per command: queue it in C (see :meth:`MaglevSimulator.command`)."""

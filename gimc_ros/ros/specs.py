@@ -44,10 +44,12 @@ def plant_specs() -> list[ParamSpec]:
                   "lockstep: reproducible run to run); '' = none", "str", read_only=True),
         ParamSpec("rt_priority", 50, "SCHED_FIFO priority of the 1 kHz loop thread (0: normal; refused "
                   "without CAP_SYS_NICE / an rtprio limit: then a WARN and normal scheduling)", "int", lo=0, hi=99, read_only=True),
-        ParamSpec("hot_path", "native", "real time: the sleep -> publish -> wait of each sample: 'native' (one C "
-                  "call without the GIL, gimc_ros/ros/plantio.c, built with gcc on first use; if it cannot be, "
-                  "a WARN and 'python') or 'python'; 'native' also integrates the simulator in C (gimc_ros/ros/simstep.c, "
-                  "checked bit-identical to the Python at load; diagnostics key 'simulator'); lockstep runs 'python'",
+        ParamSpec("hot_path", "native", "real time: the samples' sleep -> publish -> wait -> integrate -> measure: "
+                  "'native' (whole samples in one C call without the GIL, gimc_ros/ros/plantio.c pio_run, handing back "
+                  "to Python only the samples that need it, /diagnostics loop_handbacks; built with gcc on first use; "
+                  "if it cannot be, a WARN and 'python') or 'python'; 'native' integrates the simulator in C "
+                  "(gimc_ros/ros/simstep.c, checked bit-identical to the Python at load; diagnostics key 'simulator'); "
+                  "lockstep runs 'python'",
                   "str", choices=("native", "python"), read_only=True),
         ParamSpec("mass_kg", p.mass_kg, "ball mass (nominal 0.357 kg; Table II: 0.197 kg)",
                   lo=0.05, hi=2.0, unit="kg"),

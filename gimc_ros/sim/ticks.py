@@ -57,9 +57,9 @@ class TickSchedule:
         self.cutoff_ns = ADVANCE_LEAD_NS * period_ns // 1_000_000
         self.stall_ns = stall_ns
         self.adapt = adapt
-        self._lead_max = max(lead_ns, min(LEAD_MAX_NS, period_ns // 2))
-        self._lead_min = min(LEAD_MIN_NS, lead_ns)
-        self._spin_budget_ns = int(SPIN_BUDGET * period_ns)
+        self.lead_max_ns = max(lead_ns, min(LEAD_MAX_NS, period_ns // 2))
+        self.lead_min_ns = min(LEAD_MIN_NS, lead_ns)
+        self.spin_budget_ns = int(SPIN_BUDGET * period_ns)
         self.spin_ns = 0  #: the busy-wait before the deadline, a running mean over about 64 samples, ns
         self._clock = clock
         self._sleep = sleep_until_ns or DeadlineSleeper().sleep_until_ns
@@ -89,9 +89,9 @@ class TickSchedule:
         if over <= self.stall_ns:
             if self.adapt:
                 self.spin_ns += ((-over if over < 0 else 0) - self.spin_ns) >> 6
-                up = over > 0 and self.spin_ns <= self._spin_budget_ns
+                up = over > 0 and self.spin_ns <= self.spin_budget_ns
                 lead = self.lead_ns + (LEAD_UP_NS if up else -LEAD_DOWN_NS)
-                self.lead_ns = self._lead_min if lead < self._lead_min else (self._lead_max if lead > self._lead_max else lead)
+                self.lead_ns = self.lead_min_ns if lead < self.lead_min_ns else (self.lead_max_ns if lead > self.lead_max_ns else lead)
             return 0
         skip = (over // self.period_ns + 1) * self.period_ns
         self.t0_ns += skip
