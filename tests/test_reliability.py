@@ -128,9 +128,20 @@ def test_lost_controller_plant_reports_drop_reset_and_new_controller_catches(nod
     ctl.wait(5)
     _forget(nodes, ctl)
     n_active = len(_active_names(probe))
+    with probe.lock:
+        n_diag = len(probe.diag.get("/controller", []))
     nodes.start("controller")
-    # the new controller is up (its latched active_controller), then catches the ball from its stop
-    _wait(lambda: "K0" in _active_names(probe)[n_active:], 60.0, "the restarted controller")
+
+    def restarted():
+        # the new controller is up: its latched active_controller, or its /diagnostics saying so
+        # (one full-suite run, 2026-12-20, never got the latched sample in 60 s; Fast DDS's
+        # transient local delivery is known not to be certain, eProsima/Fast-DDS#3822)
+        with probe.lock:
+            diag = probe.diag.get("/controller", [])[n_diag:]
+        return "K0" in _active_names(probe)[n_active:] or any(d.get("active_controller") == "K0" for _, d in diag)
+
+    # ... then it catches the ball from its stop
+    _wait(restarted, 60.0, "the restarted controller")
     time.sleep(1.5)
     resp = probe.s.call(Trigger, "/plant_sim/reset", Trigger.Request(), timeout=10.0)
     assert resp is not None and resp.success
