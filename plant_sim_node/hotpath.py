@@ -17,7 +17,7 @@ import struct
 import time
 
 from gimc_ros.ros.cdr import unpack_command
-from gimc_ros.ros.plant_native import RING, RUN_DONE, RUN_EVENTS, RUN_STALLED, STALLED
+from gimc_ros.ros.plant_native import RING, RUN_DONE, RUN_EVENTS, RUN_STALLED, STALLED, STOPPED
 
 NS = 1_000_000_000
 LATE_EVERY = 10  #: late_command events: at most one per this many samples (the largest since the last)
@@ -78,6 +78,8 @@ class PlantHotPath:
                 self._stalled(skip)
                 return self._sample_native(k, run.gap, stall)
             else:
+                if rc != STOPPED:  # not rclpy shutting down: say why the loop ends
+                    self.get_logger().error(f"plant loop: pio_run returned {rc} (not attached?)")
                 return False
 
     def _sample_native(self, k: int, gap: float, stall: int = 0) -> bool:
@@ -150,7 +152,7 @@ class PlantHotPath:
             r.max_late_ns, r.max_late_k = late, k
 
     def _probe_commands(self, k: int) -> None:
-        """Once per sample with --stats-out (native path): the probes of the first answers C
+        """Once per sample with --stats-out (native path, after a stall): the probes of the first answers C
         took in the last cycle (their transport; for sample k's, publish -> taken and taken ->
         queued)."""
         first_j, arrival, applied = self.io.firsts

@@ -290,6 +290,8 @@ class PlantSimNode(PlantHotPath, PlantStartup, PlantScenario, PlantStatus, Valid
         if self.io is not None and not self._thread.is_alive():  # never under a running C call
             self.io.close()
         if self.trace is not None:
+            if self._thread.is_alive() and self.io is not None:  # stuck in pio_run: its rows so far
+                self.trace.n = max(self.trace.n, self.run.tr_n)
             self.trace.write(self.trace_out)
 
 

@@ -1,14 +1,17 @@
 """The plant's native sample loop (plantio.c ``pio_run``, issue 10: the plant's CPU) against the
 Python that it replaces: the wake-up lead's rule (``pio_tick_woke`` against
-:meth:`TickSchedule.woke`) and the sensor (``pio_measure`` against
-:meth:`MaglevSimulator.measure`) step by step and bit for bit; then the real plant and
-controller over real DDS on both real-time paths, every sample of the plant's own trace against
-the seeded sensor model, across a parameter change made through the parameter service while the
-C loop runs (it must hand that sample back to Python).
+:meth:`TickSchedule.woke`), the sensor (``pio_measure`` against :meth:`MaglevSimulator.measure`)
+and the next sample (``pio_next`` against the plant's Python sample) step by step and bit for
+bit; then the real plant and controller over real DDS on both real-time paths, every sample of
+the plant's own trace against the seeded sensor model, across a scenario file's event and a
+parameter change made through the parameter service while the C loop runs (it must hand those
+samples back to Python).
 
-Tried by hand, each fails here: the spin mean's shift by 5 instead of 6, the lead's clamp
-dropped, the noise index not written back (a block's samples measured twice), the sensor's
-parameters read once at start (the change never reaches C), ``poke`` not set on a change."""
+Tried by hand, each fails here: the spin mean's shift by 5 instead of 6, either of the lead's
+clamps dropped, the budget ignored, the noise index not written back (a block's samples
+measured twice), the forces read once (a mass change never reaches C), the answered flag not
+cleared, ``poke`` not set on a change, the scenario's sample not handed back, a hand-back every
+sample."""
 from __future__ import annotations
 
 import ctypes
@@ -104,6 +107,62 @@ def test_measure_in_c_is_the_simulators_sensor():
     assert python_reads == 2  # the 4096-sample block ended twice
 
 
+def test_next_sample_in_c_is_the_plants_sample():
+    """pio_next (the next sample: integrated, measured, marked unanswered) against the plant's
+    Python sample on a twin, sample by sample and bit for bit, while the mass, the coil's gain
+    and an external force change (each change in a sample Python runs, the Run refilled after
+    it, as at a hand-back), the ball is dropped and caught again (a contact event hands the
+    sample back: Python drains the events and measures), and the noise block ends twice."""
+    lib = pn.load()
+    cfg = SimConfig(seed=4)
+    py, c = MaglevSimulator(cfg), NativeMaglev(cfg)
+    ticks = _schedule()
+    run = pn.Run.for_schedule(ticks, 1, 10)
+    book = pn.Book(k=0, substeps=10, period_ns=P)
+    pio = pn.PlantIO.__new__(pn.PlantIO)  # only for attach_run's pointers: no rcl endpoints
+    pio.lib = lib
+    pio.attach_run(run, c)
+    run.enter(ticks, c, 1 << 62, 0, None)
+    handed = {"events": 0, "noise": 0, "change": 0}
+    for k in range(1, 9000):
+        u = 0.0 if 3000 <= k < 3040 else 2.0 if 6000 <= k < 6030 else 0.75 + 0.2 * np.sin(k / 40.0)
+        for s in (py, c):
+            s.command(u, 3e-4)
+        change = k % 1700 == 0
+        if change or run.noise_i >= run.noise_n:  # a sample Python runs: the change, or a refill
+            handed["change" if change else "noise"] += 1
+            for s in (py, c):
+                if change:
+                    s.mass_kg, s.coil_gain = NOMINAL.mass_kg * (1 + 0.1 * (k // 1700)), 1 - 0.05 * (k // 1700)
+                    s.force_disturbance_N = 0.05 * (k // 1700 % 2)
+                s.advance()
+            y_c, ticks.k = c.measure(), k
+            book.flags[k % pn.RING], book.k = 0, k
+            run.enter(ticks, c, 1 << 62, 0, None)
+        else:
+            py.advance()
+            book.flags[k % pn.RING] = 1
+            rc = lib.pio_next(ctypes.byref(run), ctypes.byref(book))
+            assert run.k == k
+            if rc == pn.RUN_EVENTS:  # Python measures this one
+                handed["events"] += 1
+                run.leave(ticks, c, None)
+                c._drain_events()
+                y_c = c.measure()
+                book.flags[k % pn.RING], book.k = 0, k
+                run.enter(ticks, c, 1 << 62, 0, None)
+            else:
+                assert rc == pn.RUN_DONE and book.k == k and book.flags[k % pn.RING] == 0
+                y_c = run.gap
+                run.leave(ticks, c, None)
+        y_py = py.measure()
+        st_py = (py.gap_m, py.vel_m_s, py.current_A, py.substep, py.contact, py.saturated_commands, y_py)
+        st_c = (c.gap_m, c.vel_m_s, c.current_A, c.substep, c.contact, c.saturated_commands, y_c)
+        assert st_c == st_py, f"sample {k}: C {st_c} != Python {st_py}"
+    assert py.events == c.events and len(py.events) >= 4, (py.events[:6], c.events[:6])
+    assert handed["events"] >= 4 and handed["noise"] == 2 and handed["change"] == 5, handed
+
+
 def _noise(seed: int, n: int) -> np.ndarray:
     """The simulator's sensor noise, sample by sample (its 4096-sample blocks)."""
     rng = np.random.default_rng(seed)
@@ -112,50 +171,52 @@ def _noise(seed: int, n: int) -> np.ndarray:
 
 @pytest.mark.parametrize("hot_path", ["native", "python"])
 def test_every_sample_of_the_live_loop_is_the_sensor_model(nodes, probe, tmp_path, hot_path):
-    """The real plant (seed 7) and controller, real time: the plant's own trace has samples 0,
-    1, 2, ... with none missing or repeated, and every measured gap is exactly the seeded sensor
-    model of that sample's true gap, y_k = clamp(gain x_k + bias + std n_k), bit for bit. A
-    sensor bias set through the parameter service while the loop runs takes effect at one
-    sample, k*: the model with the old bias holds before it, the new one from it on. The probes
-    (``--stats-out``) are each sample's: its slot, and for a sample answered in its own wait,
-    t_k -> taken minus publish -> taken is exactly its publish's lateness."""
+    """The real plant (seed 7, ``--duration 4``) and controller, real time: the plant's own trace
+    has samples 0 ... 3999, none missing or repeated, and every measured gap is exactly the
+    seeded sensor model of that sample's true gap, y_k = clamp(x_k + bias + std n_k), bit for
+    bit, with the bias a scenario file sets at sample 1000 exactly and the one set through the
+    parameter service while the loop runs from one sample k2 on (its next). On the native path
+    C runs several samples a call (``loop_handbacks``). The probes (``--stats-out``) are each
+    sample's: its slot, and for a sample answered in its own wait, t_k -> taken minus publish
+    -> taken is exactly its publish's lateness."""
     import json
 
-    seed, bias = 7, 3e-5
-    out, stats = tmp_path / "plant_trace.csv", tmp_path / "plant.json"
+    seed, b1, b2 = 7, 2e-5, 5e-5
+    out, stats, case = tmp_path / "plant_trace.csv", tmp_path / "plant.json", tmp_path / "case.yaml"
+    case.write_text(f"version: 1\nname: live\nduration_s: 4.0\nevents:\n  - {{t_s: 1.0, sensor_bias_m: {b1}}}\n")
     rt = ("-p", f"hot_path:={hot_path}")
-    plant = nodes.start("plant", "-p", "timing:=realtime", "-p", f"seed:={seed}", *rt,
-                        node_args=("--trace-out", str(out), "--stats-out", str(stats)))
+    plant = nodes.start("plant", "-p", "timing:=realtime", "-p", f"seed:={seed}", "-p", f"scenario_file:={case}", *rt,
+                        node_args=("--trace-out", str(out), "--stats-out", str(stats), "--duration", "4"))
     nodes.start("controller", *rt)
-    probe.wait_sim(1.5, timeout=60, procs=nodes)
+    probe.wait_sim(2.0, timeout=60, procs=nodes)
     t_set = probe.t_sim
-    ok, why = probe.s.set_param("/plant_sim", "sensor_bias_m", bias)
+    ok, why = probe.s.set_param("/plant_sim", "sensor_bias_m", b2)
     assert ok, why
     t_done = probe.t_sim
-    probe.wait_sim(probe.t_sim + 1.5, timeout=60, procs=nodes)
+    probe.wait_sim(3.0, timeout=60, procs=nodes)
     with probe.lock:
         _, d = probe.diag["/plant_sim"][-1]
     assert d["hot_path"] == hot_path, d
-    nodes.alive()
-    from conftest import stop_processes
-
-    assert stop_processes([plant]) == [0]  # the trace is written on the way out
+    if hot_path == "native":
+        assert 0 < d["loop_handbacks"] < d["published"] / 2, f"{d['loop_handbacks']} pio_run calls for {d['published']} samples"
+    assert plant.wait(timeout=60) == 0  # --duration: it stops itself, and writes the trace
     t = trace.read(out)
     k, x, y = t["k"], t["gap_m"], t["y_m"]
-    assert len(k) > 2500 and np.array_equal(k, np.arange(len(k))), "samples missing or repeated in the trace"
+    assert np.array_equal(k, np.arange(4000)), f"{len(k)} rows, not samples 0 ... 3999 once each"
     n = _noise(seed, len(k))
     lo, hi = NOMINAL.gap_min_m, NOMINAL.gap_max_m
 
     def model(b):
-        return np.clip(1.0 * x + b + 2e-6 * n, lo, hi)
+        return np.clip(x + b + 2e-6 * n, lo, hi)
 
-    old, new = y == model(0.0), y == model(bias)
-    assert np.all(old | new), f"samples {np.flatnonzero(~(old | new))[:5]} match neither sensor model"
-    k_star = int(np.argmax(new & ~old))
-    # the change reaches the loop at its next sample (true_state, behind which t_sim lags, is
-    # published every few samples): not at the C loop's next hand-back for another reason
-    assert t_set * 1000 - 50 <= k_star <= t_done * 1000 + 200, f"set at t_sim {t_set:.3f}-{t_done:.3f} s, effective at sample {k_star}"
-    assert np.all(old[:k_star]) and np.all(new[k_star:]), "the sensor bias came and went"
+    m0, m1, m2 = (y == model(b) for b in (0.0, b1, b2))
+    assert np.all(m0[:1000]) and not np.any(m1[:1000] & ~m0[:1000]), "before sample 1000: not the unbiased sensor"
+    k2 = 1000 + int(np.argmax(m2[1000:] & ~m1[1000:]))
+    assert np.all(m1[1000:k2]) and np.all(m2[k2:]), f"the scenario's bias from 1000, the set one from {k2}: not so"
+    assert not np.all(m0[1000:k2]), "the scenario's event never took effect"
+    # the set reaches the loop at its next sample (t_sim, from true_state every few samples, lags
+    # a little): not at the C loop's next hand-back for another reason
+    assert t_set * 1000 - 50 <= k2 <= t_done * 1000 + 200, f"set at t_sim {t_set:.3f}-{t_done:.3f} s, effective at sample {k2}"
     pr = json.loads(stats.read_text())
     n_k = len(k)
     slot, late = np.array(pr["slot"][:n_k]), np.array(pr["tick_lateness_ns"][:n_k])

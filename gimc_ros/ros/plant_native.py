@@ -22,6 +22,7 @@ SOURCE = Path(__file__).with_name("plantio.c")
 MAX_CMDS = 32  #: plantio.c MAX_CMDS
 RING = 4096  #: plantio.c RING: samples of history kept for answered flags and latency statistics
 STALLED = 1  #: pio_cycle: woke later than stall_ns after the deadline, nothing published
+STOPPED = -3  #: pio_cycle / pio_run: the rcl context is gone (rclpy shut down)
 RUN_DONE, RUN_STALLED, RUN_EVENTS = 0, 1, 2  #: pio_run: why it handed back (see plantio.c)
 
 
@@ -173,6 +174,7 @@ def load() -> ctypes.CDLL:
                "pio_run": ([vp, ctypes.POINTER(Run), ctypes.c_double], ctypes.c_int),
                "pio_tick_woke": ([ctypes.POINTER(Run), i64], ctypes.c_int),
                "pio_measure": ([ctypes.POINTER(Run)], ctypes.c_double),
+               "pio_next": ([ctypes.POINTER(Run), ctypes.POINTER(Book)], ctypes.c_int),
                "pio_run_size": ([], i64), "pio_run_offset": ([ctypes.c_int], i64)}
         declare(lib, sig)
         for name, mirror in (("pio_out_size", Out), ("pio_book_size", Book), ("pio_run_size", Run)):
@@ -236,7 +238,8 @@ class PlantIO:
 
     def cycle(self, wake_ns: int, deadline_ns: int, stall_ns: int, sec: int, nsec: int, gap_m: float,
               until_ns: int) -> int:
-        """Once per sample: sleep, publish on the deadline, wait for its command (see plantio.c).
+        """Once per sample after a stall (:meth:`run` otherwise): sleep, publish on the deadline,
+        wait for its command (see plantio.c).
         0, :data:`STALLED` (nothing published), or a negative error (rclpy shut down)."""
         return self._cycle(self.h, wake_ns, deadline_ns, stall_ns, sec, nsec, gap_m, until_ns)
 

@@ -1,4 +1,4 @@
-/* The plant's 1 kHz I/O in C (issue 10): one call per sample, without the GIL.
+/* The plant's 1 kHz I/O in C (issue 10): whole samples in one call, without the GIL.
  *
  * pio_cycle(): sleep to the tick's wake-up instant (absolute, CLOCK_MONOTONIC), busy-wait the
  * last microseconds to the deadline t_k, patch the stamp and the gap into the serialised
@@ -8,8 +8,8 @@
  * (pio_attach_book): queued in the C simulator (simstep.c ms_command) at its arrival offset and
  * counted there, by book_apply, the rules of plant_sim_node/hotpath.py PlantHotPath._apply
  * (tests/test_plant_book.py holds the two equal); its stamp, effort[0], arrival and the sample
- * it first answers also go to the caller's pio_out_t (for the probes). The caller integrates
- * the sample after the call. A wake-up later than ``stall_ns`` after the deadline returns
+ * it first answers also go to the caller's pio_out_t (for the probes). The caller (pio_run, or
+ * Python after a stall) integrates the next sample after the call. A wake-up later than ``stall_ns`` after the deadline returns
  * PIO_STALLED before anything is published: the caller moves its schedule on and calls again
  * with the new deadline and stamp.
  *
@@ -331,6 +331,20 @@ static void record_late(pio_run_t *r, int64_t k, int64_t late) {
   if (late > r->max_late_ns) { r->max_late_ns = late; r->max_late_k = k; }
 }
 
+/* Once per sample (pio_run, after sample r->k's cycle): the next sample, plant_sim_node's _sample
+ * without the rare parts: [t_k, t_{k+1}] integrated (simstep.c ms_advance), then, unless a
+ * contact event needs Python (RUN_EVENTS), measured into r->gap and marked unanswered (RUN_DONE).
+ * No rcl: tests/test_plant_run.py drives it against the Python simulator. */
+int pio_next(pio_run_t *r, pio_book_t *b) {
+  const int64_t k = ++r->k;
+  r->advance(r->sim, b->substeps, r->k_m, r->g0);
+  if (r->sim->n_events) return RUN_EVENTS;
+  r->gap = pio_measure(r);
+  b->flags[k % RING] = 0;
+  b->k = k;
+  return RUN_DONE;
+}
+
 /* Once per run of samples (real time, native): sample r->k's cycle (its gap measured by the
  * caller), then sample after sample while none needs Python, each integrated (ms_advance),
  * measured, published, answered and recorded here as plant_sim_node's _sample and
@@ -374,12 +388,9 @@ int pio_run(pio_t *h, pio_run_t *r, double gap) {
     if (__atomic_load_n(&r->stop, __ATOMIC_ACQUIRE) || __atomic_load_n(&r->poke, __ATOMIC_ACQUIRE) ||
         k + 1 >= r->stop_k || r->noise_i >= r->noise_n || (b->late_max && k - r->late_post_k >= r->late_every))
       return RUN_DONE;
-    r->k = ++k;  /* the next sample: integrate [t_{k-1}, t_k], then measure it */
-    r->advance(s, b->substeps, r->k_m, r->g0);
-    if (s->n_events) return RUN_EVENTS;
-    gap = pio_measure(r);
-    b->flags[k % RING] = 0;
-    b->k = k;
+    if (pio_next(r, b) == RUN_EVENTS) return RUN_EVENTS;
+    k = r->k;
+    gap = r->gap;
   }
 }
 

@@ -3,10 +3,12 @@
 :class:`NativeMaglev` is a :class:`~gimc_ros.sim.simulator.MaglevSimulator` whose integration
 (RK4 of (8)-(9), the command queue, the stops) runs in C: about 1 us a sample instead of the
 Python's 12-20 us (issue 10: the plant's CPU). The state lives in a ctypes structure behind the
-same attributes; the sensor (seeded noise), the faults' parameters and the events stay Python.
-:func:`load` builds the library (gcc, cached like the other native parts; loaded as a
-``PyDLL``: a call of a microsecond keeps the GIL, so the loop thread offers no other thread the
-GIL in the middle of a sample) and checks it against
+same attributes; the faults' parameters and the events stay Python, and so does the sensor
+here (plantio.c ``pio_measure`` reads the same noise block in the plant's native sample loop,
+which also calls ``ms_advance`` itself, without the GIL). :func:`load` builds the library (gcc,
+cached like the other native parts; loaded as a ``PyDLL``: a call from Python, of a
+microsecond, keeps the GIL, so the loop thread offers no other thread the GIL in the middle of a
+sample) and checks it against
 the Python simulator through touches, drops, saturation and a changing delay: bit-identical or
 :class:`~gimc_ros.ros.native.NativeUnavailable`.
 """

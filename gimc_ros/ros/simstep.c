@@ -3,7 +3,8 @@
  * operation, so the trajectory is bit-identical to the Python (checked when the library loads,
  * gimc_ros/ros/sim_native.py, and by tests/test_native_sim.py). Built with -ffp-contract=off;
  * (x + x0)^2 goes through libm's pow, as Python's ** does. Pure C: no rcl, no allocation, no
- * logging; the sensor (noise) and the faults' parameters stay Python. */
+ * logging; the faults' parameters stay Python (the sensor is plantio.c's pio_measure, which
+ * with pio_run calls ms_advance through a pointer: simstep.h). */
 #include "simstep.h"
 
 /* through a pointer: gcc would fold pow(x, 2.0) into x * x, which differs from libm's pow in
