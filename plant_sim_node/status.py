@@ -28,7 +28,9 @@ class PlantStatus:
         return out
 
     def stats(self) -> dict:
-        """Snapshot for /diagnostics (executor thread; copies, never blocks the loop)."""
+        """Snapshot for /diagnostics (executor thread; copies, never blocks the loop). On the
+        native path C runs without the GIL meanwhile, so the simulator's values (``t_sim_s``,
+        ``gap_m``, ...) may come from two adjacent samples: monitoring only."""
         sim, b, r = self.sim, self.book, self.run
         wake = r if self.io else self.ticks  # the native loop's schedule lives in the Run while C runs
         answered = b.answered  # read before published, and keep the two reads adjacent: C counts a
