@@ -1,4 +1,4 @@
 """``python -m controller_node``, the same as the ``controller_node`` executable."""
-from .node import main
+from . import main
 
 raise SystemExit(main())

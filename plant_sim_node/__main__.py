@@ -1,4 +1,4 @@
 """``python -m plant_sim_node``, the same as the ``plant_sim_node`` executable."""
-from .node import main
+from . import main
 
 raise SystemExit(main())

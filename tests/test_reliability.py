@@ -483,6 +483,31 @@ def test_signals_during_shutdown_exit_0_with_whole_stats(nodes, probe, tmp_path)
         assert json.loads(st[which].read_text())["published"] > 0
 
 
+def test_a_signal_during_the_imports_is_a_clean_stop(tmp_path):
+    """A node's executable (gimc_ros.ros.entry.run) takes a SIGINT that comes while it imports
+    as a clean stop: exit 0 at once, the rest of the imports and main never run. Without it the
+    same import dies of the signal (inside rclpy's C extension it became an ImportError: exit 1,
+    a clean-clone CI run); and one that came after the imports, before guard_signals, sets the
+    stop event at once."""
+    import subprocess
+    import sys
+
+    (tmp_path / "slow_node.py").write_text(
+        "import os, signal, time\nos.kill(os.getpid(), signal.SIGINT)\ntime.sleep(0.1)\nprint('imports went on')\n\n"
+        "def main(argv=None):\n    raise SystemExit('main ran')\n")
+    run = "import sys; from gimc_ros.ros.entry import run; sys.exit(run('slow_node', 'slow_node'))"
+    r = subprocess.run([sys.executable, "-c", run], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout == "slow_node: interrupted during start-up\n", (r.returncode, r.stdout, r.stderr)
+    bare = subprocess.run([sys.executable, "-c", "import slow_node"], cwd=tmp_path, capture_output=True, text=True,
+                          timeout=120)
+    assert bare.returncode != 0 and "KeyboardInterrupt" in bare.stderr, (bare.returncode, bare.stderr[-500:])
+    late = ("import os, signal, sys\nfrom gimc_ros.ros import entry\nsignal.signal(signal.SIGTERM, entry._early)\n"
+            "os.kill(os.getpid(), signal.SIGTERM)\nfrom gimc_ros.ros.process import guard_signals\n"
+            "sys.exit(0 if guard_signals().is_set() else 3)\n")
+    r = subprocess.run([sys.executable, "-c", late], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, (r.returncode, r.stderr[-500:])
+
+
 def test_stop_event_set_after_teardown_does_not_raise(ros_domain, monkeypatch):
     """The deterministic half of the test above: after ``spin_until_shutdown`` has torn the node
     down, ``StopEvent.set`` (what the signal handler calls) must not wake the destroyed guard

@@ -120,6 +120,10 @@ def guard_signals(grace_s: float = 5.0) -> StopEvent:
     signal.signal(signal.SIGINT, _handler)
     signal.signal(signal.SIGTERM, _handler)
     signal.set_wakeup_fd(w, warn_on_full_buffer=False)
+    from .entry import EARLY
+
+    if EARLY:  # one came while the node was importing (entry.run): stop at once
+        stop.set()
 
     def watchdog():
         os.read(r, 1)
