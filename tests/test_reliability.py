@@ -485,27 +485,33 @@ def test_signals_during_shutdown_exit_0_with_whole_stats(nodes, probe, tmp_path)
 
 def test_a_signal_during_the_imports_is_a_clean_stop(tmp_path):
     """A node's executable (gimc_ros.ros.entry.run) takes a SIGINT that comes while it imports
-    as a clean stop: exit 0 at once, the rest of the imports and main never run. Without it the
-    same import dies of the signal (inside rclpy's C extension it became an ImportError: exit 1,
-    a clean-clone CI run); and one that came after the imports, before guard_signals, sets the
-    stop event at once."""
+    as a clean stop: exit 0 at once, the rest of the imports and main never run, also inside an
+    extension's init that turns a KeyboardInterrupt into an ImportError (as rclpy's did: exit 1,
+    a clean-clone CI run), which is what the same import does without it. A SIGTERM after the
+    imports, before guard_signals, sets guard_signals' stop event at once. Each child gets
+    Python's own SIGINT handling first: a runner may start the tests with SIGINT ignored."""
     import subprocess
     import sys
 
     (tmp_path / "slow_node.py").write_text(
-        "import os, signal, time\nos.kill(os.getpid(), signal.SIGINT)\ntime.sleep(0.1)\nprint('imports went on')\n\n"
-        "def main(argv=None):\n    raise SystemExit('main ran')\n")
-    run = "import sys; from gimc_ros.ros.entry import run; sys.exit(run('slow_node', 'slow_node'))"
-    r = subprocess.run([sys.executable, "-c", run], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+        "import os, signal, time\ntry:\n    os.kill(os.getpid(), signal.SIGINT)\n    time.sleep(0.1)\n"
+        "    print('imports went on')\nexcept BaseException as e:  # as pybind11's module init\n"
+        "    raise ImportError('initialization failed') from e\n\ndef main(argv=None):\n    raise SystemExit('main ran')\n")
+    (tmp_path / "late_node.py").write_text(
+        "import os, signal\n\ndef main(argv=None):\n    os.kill(os.getpid(), signal.SIGTERM)\n"
+        "    from gimc_ros.ros.process import guard_signals\n    return 0 if guard_signals().is_set() else 3\n")
+    default = "import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+
+    def child(code):
+        return subprocess.run([sys.executable, "-c", default + code], cwd=tmp_path, capture_output=True, text=True,
+                              timeout=120)
+
+    r = child("from gimc_ros.ros.entry import run; sys.exit(run('slow_node', 'slow_node'))")
     assert r.returncode == 0 and r.stdout == "slow_node: interrupted during start-up\n", (r.returncode, r.stdout, r.stderr)
-    bare = subprocess.run([sys.executable, "-c", "import slow_node"], cwd=tmp_path, capture_output=True, text=True,
-                          timeout=120)
-    assert bare.returncode != 0 and "KeyboardInterrupt" in bare.stderr, (bare.returncode, bare.stderr[-500:])
-    late = ("import os, signal, sys\nfrom gimc_ros.ros import entry\nsignal.signal(signal.SIGTERM, entry._early)\n"
-            "os.kill(os.getpid(), signal.SIGTERM)\nfrom gimc_ros.ros.process import guard_signals\n"
-            "sys.exit(0 if guard_signals().is_set() else 3)\n")
-    r = subprocess.run([sys.executable, "-c", late], cwd=tmp_path, capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, (r.returncode, r.stderr[-500:])
+    bare = child("import slow_node")
+    assert bare.returncode == 1 and "ImportError: initialization failed" in bare.stderr, (bare.returncode, bare.stderr[-500:])
+    r = child("from gimc_ros.ros.entry import run; sys.exit(run('late_node', 'late_node'))")
+    assert r.returncode == 0, (r.returncode, r.stdout, r.stderr[-500:])
 
 
 def test_stop_event_set_after_teardown_does_not_raise(ros_domain, monkeypatch):

@@ -122,8 +122,10 @@ def guard_signals(grace_s: float = 5.0) -> StopEvent:
     signal.set_wakeup_fd(w, warn_on_full_buffer=False)
     from .entry import EARLY
 
-    if EARLY:  # one came while the node was importing (entry.run): stop at once
+    if EARLY:  # one came after the node's imports (entry.run), before this: as if it came now
+        EARLY.clear()
         stop.set()
+        os.write(w, b"\0")  # the watchdog's wake-up, as the C-level handler writes it
 
     def watchdog():
         os.read(r, 1)
