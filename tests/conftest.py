@@ -61,6 +61,35 @@ def _reserve_domain():
     raise RuntimeError("no free ROS_DOMAIN_ID in 100-230")
 
 
+#: what a hot loop may leave allocated and peak at, in bytes: its state at the end holds a few
+#: fresh floats and tuples (472-744 B measured), while a leak of one float a sample over the
+#: 2000 samples traced would be 16-96 kB
+ALLOC_LEFT_MAX, ALLOC_PEAK_MAX = 4096, 8192
+
+
+def allocations(fn) -> tuple[int, int]:
+    """The bytes a second ``fn()`` leaves allocated and its peak, by tracemalloc, with the cyclic
+    GC held off meanwhile (a collection in the window runs other tests' finalizers, not
+    ``fn``'s); the first call, untraced, warms ``fn``'s code. Tight bounds went red: 716 B left
+    in one clean-clone CI run of test_step_hold_and_causes_allocate_nothing against 512."""
+    import gc
+    import tracemalloc
+
+    fn()
+    gc.collect()
+    gc.disable()
+    try:
+        tracemalloc.start()
+        base = tracemalloc.get_traced_memory()[0]
+        tracemalloc.reset_peak()
+        fn()
+        cur, peak = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+    finally:
+        gc.enable()
+    return cur - base, peak - base
+
+
 def node_env(domain: int) -> dict:
     env = dict(os.environ)
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"

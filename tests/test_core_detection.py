@@ -2,10 +2,10 @@
 the set-point gate, the 'evidence' rule that switches back to K0 when the fault clears, the
 evidence hold after a host stall, and the cause of the last switch (docs/detection.md)."""
 import math
-import tracemalloc
 
 import numpy as np
 import pytest
+from conftest import ALLOC_LEFT_MAX, ALLOC_PEAK_MAX, allocations
 
 from gimc_ros.control.design import GimcDesign, load_detector_thresholds, load_latency_budget, load_threshold
 from gimc_ros.control.detector import CAUSES, Switch
@@ -144,17 +144,16 @@ def test_step_hold_and_causes_allocate_nothing(design):
     for g, r in zip(gaps[:1000], refs[:1000]):
         st.step(g, r)
     hot = list(zip(gaps[1000:], refs[1000:]))
-    tracemalloc.start()
-    base = tracemalloc.get_traced_memory()[0]
-    tracemalloc.reset_peak()
-    for i, (g, r) in enumerate(hot):
-        if i % 700 == 0:
-            st.hold_evidence(12)
-        st.step(g, r)
-        _ = (st.last_cause, st.last_cause_abs_r, st.last_cause_energy, st.held)
-    cur, peak = tracemalloc.get_traced_memory()
-    tracemalloc.stop()
-    assert cur - base < 512 and peak - base < 2048
+
+    def run():
+        for i, (g, r) in enumerate(hot):
+            if i % 700 == 0:
+                st.hold_evidence(12)
+            st.step(g, r)
+            _ = (st.last_cause, st.last_cause_abs_r, st.last_cause_energy, st.held)
+
+    cur, peak = allocations(run)
+    assert cur < ALLOC_LEFT_MAX and peak < ALLOC_PEAK_MAX, (cur, peak)
     assert math.isfinite(st.energy) and st.energy > 0 and st.evidence_holds >= 7
 
 

@@ -1,9 +1,9 @@
 """GIMC structure (2)-(5), (17)-(19): factorisations, Q, residual, switch, real-time stepper."""
 import math
-import tracemalloc
 
 import numpy as np
 import pytest
+from conftest import ALLOC_LEFT_MAX, ALLOC_PEAK_MAX, allocations
 
 from gimc_ros.control.design import GimcDesign, load_threshold
 from gimc_ros.control.detector import Switch
@@ -134,16 +134,15 @@ def test_switch_ons_allocate_nothing(design):
             st.mode = m
             st.step(g, 0.0)
         hot = list(zip(modes[1000:], gaps[1000:]))
-        tracemalloc.start()
-        base = tracemalloc.get_traced_memory()[0]
-        tracemalloc.reset_peak()
-        for m, g in hot:
-            st.mode = m
-            st.step(g, 0.0)
-        cur, peak = tracemalloc.get_traced_memory()
-        tracemalloc.stop()
+
+        def run(st=st, hot=hot):
+            for m, g in hot:
+                st.mode = m
+                st.step(g, 0.0)
+
+        cur, peak = allocations(run)
         assert st.q_gain == 1.0 or st.q_gain == 0.0
-        assert cur - base < 512 and peak - base < 2048, (init, cur - base, peak - base)
+        assert cur < ALLOC_LEFT_MAX and peak < ALLOC_PEAK_MAX, (init, cur, peak)
 
 
 def test_switch_init_is_validated(design):
@@ -181,15 +180,13 @@ def test_step_allocates_nothing():
     warm, hot = gaps[:1000], gaps[1000:]
     for g in warm:
         st.step(g, 1e-3)
-    tracemalloc.start()
-    base = tracemalloc.get_traced_memory()[0]
-    tracemalloc.reset_peak()
-    for g in hot:
-        st.step(g, 1e-3)
-    cur, peak = tracemalloc.get_traced_memory()
-    tracemalloc.stop()
+    def run():
+        for g in hot:
+            st.step(g, 1e-3)
+
+    cur, peak = allocations(run)
     # no array per step: a leak of one 8-byte float per step would already be 16 kB
-    assert cur - base < 512 and peak - base < 2048
+    assert cur < ALLOC_LEFT_MAX and peak < ALLOC_PEAK_MAX, (cur, peak)
 
 
 @pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf"), -1e-3, 0.5])
