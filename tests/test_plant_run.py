@@ -214,9 +214,12 @@ def test_every_sample_of_the_live_loop_is_the_sensor_model(nodes, probe, tmp_pat
     k2 = 1000 + int(np.argmax(m2[1000:] & ~m1[1000:]))
     assert np.all(m1[1000:k2]) and np.all(m2[k2:]), f"the scenario's bias from 1000, the set one from {k2}: not so"
     assert not np.all(m0[1000:k2]), "the scenario's event never took effect"
-    # the set reaches the loop at its next sample (t_sim, from true_state every few samples, lags
-    # a little): not at the C loop's next hand-back for another reason
-    assert t_set * 1000 - 50 <= k2 <= t_done * 1000 + 200, f"set at t_sim {t_set:.3f}-{t_done:.3f} s, effective at sample {k2}"
+    # the set reaches the loop at its next sample, not at the C loop's next hand-back for another
+    # reason. t_sim is the probe's, from true_state's stamps: it lags a little, and a stall skip
+    # moves the stamps on by the skipped slots, not the samples (1719 against t_sim 2.046 s once)
+    skipped = json.loads(stats.read_text())["stall_skipped_samples"]
+    assert t_set * 1000 - 50 - skipped <= k2 <= t_done * 1000 + 200, \
+        f"set at t_sim {t_set:.3f}-{t_done:.3f} s, effective at sample {k2} ({skipped} slots skipped)"
     pr = json.loads(stats.read_text())
     n_k = len(k)
     slot, late = np.array(pr["slot"][:n_k]), np.array(pr["tick_lateness_ns"][:n_k])
