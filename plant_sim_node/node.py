@@ -38,7 +38,7 @@ from gimc_ros.ros.cdr import RangePacker, StatePacker
 from gimc_ros.ros.hotpath import HotReader, HotWriter
 from gimc_ros.ros.outbox import Outbox
 from gimc_ros.ros.params import ValidatedNode
-from gimc_ros.ros.plant_native import Book, BookRing, Run, RunRing
+from gimc_ros.ros.plant_native import Book, Run, StructRing
 from gimc_ros.ros.process import (
     RunProbe,
     has_guard_conditions,
@@ -147,13 +147,13 @@ class PlantSimNode(PlantHotPath, PlantStartup, PlantScenario, PlantStatus, Valid
         self.book = b = Book(k=-1, period_ns=self.period_ns, substeps=SUBSTEPS, sim_per_wall=self._sim_per_wall,
                              late_ns=int(LATE_COMMAND_S / TS_S * self.period_ns))
         self._flags = b.flags  # a view of the Book's
-        self._lat = BookRing(b)  # command transport latency (arrival - t_k), ns
+        self._lat = StructRing(b, "lat", "lat_n")  # command transport latency (arrival - t_k), ns
         self.timeouts = 0
         #: the native sample loop's state (plantio.c pio_run), and the wake-up lateness record of
         #: both paths: late_ticks (woke more than Ts/2 after the deadline), max_late_ns/_k, the ring
         self.run = Run.for_schedule(self.ticks, self.v["true_state_every"], LATE_EVERY)
         self.run.bind_outputs(self.probe, PROBES, self.trace)
-        self._late = RunRing(self.run)  # realtime: wake-up lateness of each tick, ns
+        self._late = StructRing(self.run, "late", "late_n")  # realtime: wake-up lateness of each tick, ns
         self._t0_wall = 0
         self._wall_minus_mono = 0
         self._ev_i = 0

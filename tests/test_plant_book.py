@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from gimc_ros.ros import plant_native, sim_native
-from gimc_ros.ros.plant_native import RING, Book, BookRing, apply_in_c, bind_book
+from gimc_ros.ros.plant_native import RING, Book, StructRing, apply_in_c, bind_book
 from gimc_ros.sim.simulator import SUBSTEPS, SimConfig
 from plant_sim_node.hotpath import PlantHotPath
 
@@ -39,7 +39,7 @@ class _PythonSide(PlantHotPath):
     _sent_ns = 0
 
     def __init__(self, book: Book, sim):
-        self.book, self.sim, self._lat, self._flags = book, sim, BookRing(book), book.flags
+        self.book, self.sim, self._lat, self._flags = book, sim, StructRing(book, "lat", "lat_n"), book.flags
 
 
 def _book() -> Book:

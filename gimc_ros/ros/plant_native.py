@@ -115,39 +115,24 @@ class Run(ctypes.Structure):
             trace.n = self.tr_n
 
 
-class RunRing(Ring):
-    """:class:`~gimc_ros.ros.diagnostics.Ring` over :attr:`Run.late` (the wake-up lateness)."""
+class StructRing(Ring):
+    """:class:`~gimc_ros.ros.diagnostics.Ring` over an array of a ctypes struct shared with C and
+    its count field: :attr:`Book.lat` / ``lat_n`` (command transport), :attr:`Run.late` /
+    ``late_n`` (wake-up lateness). The executor's copy may see one slot that C writes meanwhile
+    (statistics only)."""
 
-    def __init__(self, run: Run):
-        self.size, self._a, self._run, self._seen = RING, run.late, run, 0
-
-    @property
-    def n(self) -> int:
-        return self._run.late_n
-
-    def put(self, value: int) -> None:
-        """Once per sample (Python path)."""
-        r = self._run
-        self._a[r.late_n % RING] = value
-        r.late_n += 1
-
-
-class BookRing(Ring):
-    """:class:`~gimc_ros.ros.diagnostics.Ring` over :attr:`Book.lat` (its count ``lat_n``).
-    The executor's copy may see one slot that C writes meanwhile (statistics only)."""
-
-    def __init__(self, book: Book):
-        self.size, self._a, self._book, self._seen = RING, book.lat, book, 0
+    def __init__(self, owner, array: str, count: str):
+        self.size, self._a, self._owner, self._count, self._seen = RING, getattr(owner, array), owner, count, 0
 
     @property
     def n(self) -> int:
-        return self._book.lat_n
+        return getattr(self._owner, self._count)
 
     def put(self, value: int) -> None:
-        """Once per command (Python path)."""
-        b = self._book
-        self._a[b.lat_n % RING] = value
-        b.lat_n += 1
+        """Once per command or sample (Python path; C writes it on the native one)."""
+        n = getattr(self._owner, self._count)
+        self._a[n % RING] = value
+        setattr(self._owner, self._count, n + 1)
 
 
 _LIB = None
