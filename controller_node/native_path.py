@@ -105,6 +105,6 @@ class ControllerNativePath:
             self.trace.n = int(s["trace_rows"])
 
     def _native_schedule(self) -> None:
-        """Executor side, after a start event: the reference schedule to the loop."""
+        """Executor side, on a new plant run's clock: the reference schedule to the loop."""
         ops = [("ref_begin", 0, 0)] + [("ref_add", v, s) for s, v in self._ref_stamps] + [("ref_end", 0, 0)]
         self._native_post(*ops)

@@ -107,6 +107,7 @@ class ControllerNode(ControllerLifecycle, ControllerScenario, ControllerStatus, 
         self.pub_active = self.create_publisher(String, "active_controller", STATE_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", DIAG_QOS)
         self.create_subscription(String, "events", self._on_plant_event, EVENTS_QOS)
+        self.create_subscription(String, "plant_clock", self._on_plant_clock, STATE_QOS)
         self.create_service(Trigger, "~/reset", self._on_reset)
         self.add_post_set_parameters_callback(self._post_set)
         self.create_timer(v["diagnostics_period_s"], self._publish_diagnostics)
@@ -136,12 +137,12 @@ class ControllerNode(ControllerLifecycle, ControllerScenario, ControllerStatus, 
         self.lost = False
         self.lost_events = 0
         self._last_rx_mono = 0
-        self.plant_lockstep = None  # from the plant's latched 'start' event (None: not seen yet)
-        self._plant_stall_n = 0  # set by the executor on a plant 'stall' event, taken by the loop
+        self.plant_lockstep = None  # from the plant's latched plant_clock (None: not seen yet)
+        self._plant_stall_n = 0  # set by the executor on a plant stall / late_command event, taken by the loop
         self._ref_stamps = []  # the scenario's reference events: (stamp_ns, value), once sample 0 is known
         self._ref_i = 0
         self._ref_next = NEVER  # stamp of the next one
-        self._stamp_shift_ns = 0  # the plant's stall skips so far: stamps moved on, samples did not
+        self._stamp_shift_ns = 0  # the plant run's stall skips so far (plant_clock): stamps moved on, samples did not
         self.late_samples = 0  # measurements that started an evidence hold
         self.own_stalls = 0  # waits that returned > stale_after_s late (this process was frozen)
 

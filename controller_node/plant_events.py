@@ -1,5 +1,6 @@
-"""The plant's ``events`` as the controller reads them (executor side): how the plant keeps time
-(start), and when the loop itself was late (stall, late_command): evidence holds for the loop."""
+"""What the plant tells the controller besides its measurements (executor side): how it keeps
+time (``plant_clock``: timing, sample 0's stamp, its stall skips so far), and when the loop itself
+was late (``events``: stall, late_command): evidence holds for the loop."""
 from __future__ import annotations
 
 import json
@@ -9,36 +10,67 @@ from std_msgs.msg import String
 from gimc_ros.control.plant import TS_S
 
 
+def parse_plant_clock(data: str) -> tuple[bool, int, int]:
+    """``plant_clock``'s JSON -> (lockstep, stamp0_ns, skipped_ns); ValueError names what is wrong."""
+    try:
+        c = json.loads(data)
+        timing, stamp0, skipped = c["timing"], c["stamp0_ns"], c["skipped_ns"]
+    except (ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"plant_clock {data[:200]!r}: want JSON with timing, stamp0_ns, skipped_ns ({e!r})") from None
+    if timing not in ("realtime", "lockstep"):
+        raise ValueError(f"plant_clock timing {timing!r}: allowed realtime, lockstep")
+    if not all(type(v) is int and v >= 0 for v in (stamp0, skipped)):
+        raise ValueError(f"plant_clock stamp0_ns {stamp0!r}, skipped_ns {skipped!r}: want integers >= 0 (ns)")
+    return timing == "lockstep", stamp0, skipped
+
+
 class ControllerPlantEvents:
     """Mixed into :class:`controller_node.node.ControllerNode`."""
 
-    def _on_plant_event(self, msg: String) -> None:
-        # the plant's latched 'start' event says how it keeps time: in lockstep the pace of the
-        # measurements is the machine's, not the wall clock's, so silence is not a lost peer
+    _clock_stamp0_ns = None  #: sample 0's stamp of the plant run the reference schedule is for
+    _clock_skipped_ns = 0  #: that run's stall skips already in ``_stamp_shift_ns``
+
+    def _on_plant_clock(self, msg: String) -> None:
+        # latched (depth 1): a controller that joins late, or a plant that restarts, gives the
+        # current clock. In lockstep the pace of the measurements is the machine's, not the wall
+        # clock's, so silence is not a lost peer.
+        try:
+            lockstep, stamp0, skipped = parse_plant_clock(msg.data)
+        except ValueError as e:
+            self.get_logger().warning(f"ignored: {e}")
+            return
         nat = self.native
-        if '"start"' in msg.data:
-            self.plant_lockstep = '"lockstep"' in msg.data
+        if stamp0 != self._clock_stamp0_ns:  # a new plant run: its schedule from its sample 0
+            self._clock_stamp0_ns, self._clock_skipped_ns = stamp0, 0
+            self._stamp_shift_ns = 0
+            self.plant_lockstep = lockstep
             if nat is not None:
-                self._native_post(("lockstep", float(self.plant_lockstep), 0))
+                self._native_post(("lockstep", float(lockstep), 0))
             if self._ref_events:
-                self._schedule_reference(msg.data)
+                self._schedule_reference(stamp0)  # the shift starts at 0 again
                 if nat is not None:
                     self._native_schedule()
-        elif '"stall"' in msg.data:  # the plant's own process stalled: the next samples are suspect
-            try:
-                skipped_s = float(json.loads(msg.data)["skipped_s"])
-                n, shift = max(1, int(round(skipped_s / TS_S))), int(round(skipped_s * 1e9))
-            except (ValueError, KeyError, TypeError):
-                n, shift = 1, 0
-            self._plant_stall_n = max(self._plant_stall_n, n)
+        shift = skipped - self._clock_skipped_ns  # stamps moved on, samples did not
+        if shift:
+            self._clock_skipped_ns = skipped
             self._stamp_shift_ns += shift
             if nat is not None:
-                self._native_post(("hold", 0, n), ("shift", 0, shift))
+                self._native_post(("shift", 0, shift))
+
+    def _on_plant_event(self, msg: String) -> None:
+        if '"stall"' in msg.data:  # the plant's own process stalled: the next samples are suspect
+            try:
+                n = max(1, int(round(float(json.loads(msg.data)["skipped_s"]) / TS_S)))
+            except (ValueError, KeyError, TypeError):
+                n = 1
+            self._plant_stall_n = max(self._plant_stall_n, n)
+            if self.native is not None:
+                self._native_post(("hold", 0, n))
         elif '"late_command"' in msg.data:  # a command reached the plant late: its transient is not evidence
             try:
                 n = max(1, int(float(json.loads(msg.data)["late_s"]) / TS_S))
             except (ValueError, KeyError, TypeError):
                 n = 1
             self._plant_stall_n = max(self._plant_stall_n, n)
-            if nat is not None:
+            if self.native is not None:
                 self._native_post(("hold", 0, n))

@@ -1,8 +1,6 @@
 """The controller's share of a scenario file: its ``reference_m`` events, applied at the
-measurement whose stamp is their plant time (the plant's ``start`` event gives sample 0's stamp)."""
+measurement whose stamp is their plant time (``plant_clock`` gives sample 0's stamp)."""
 from __future__ import annotations
-
-import json
 
 from rclpy.parameter import Parameter
 
@@ -13,9 +11,9 @@ TS_NS = 1_000_000
 
 class ControllerScenario:
     """Mixed into :class:`controller_node.node.ControllerNode`. In real time a stall of the plant
-    moves its stamps on by the skipped time (:class:`gimc_ros.sim.ticks.TickSchedule`); its stall
-    event shifts the schedule likewise, so an event lands on its sample unless it falls between
-    the skip and the event's arrival (tens of ms). Lockstep has no skips: exact."""
+    moves its stamps on by the skipped time (:class:`gimc_ros.sim.ticks.TickSchedule`); its
+    ``plant_clock`` then shifts the schedule likewise, so an event lands on its sample unless it
+    falls between the skip and the clock's arrival (tens of ms). Lockstep has no skips: exact."""
 
     _reflecting = False
 
@@ -30,12 +28,8 @@ class ControllerScenario:
         self.get_logger().info(f"scenario {sc.name!r} from {path}: {len(events)} reference events")
         return events
 
-    def _schedule_reference(self, start_event: str) -> None:
-        """Executor side, on the plant's start event: the events' stamps from sample 0's."""
-        try:
-            stamp0 = int(json.loads(start_event)["stamp0_ns"])
-        except (ValueError, KeyError, TypeError):
-            return
+    def _schedule_reference(self, stamp0: int) -> None:
+        """Executor side, on a new plant run's clock: the events' stamps from sample 0's."""
         stamps = sorted(((stamp0 + sample_of(t) * TS_NS, i, v) for i, (t, v) in enumerate(self._ref_events)))
         self._ref_next = NEVER
         self.reference_m = 0.0  # a (new) run of the file starts at X, as offline
@@ -51,7 +45,7 @@ class ControllerScenario:
             self.reference_m = st[i][1]
             self._post_reference(st[i][1], sns)
             i += 1
-        if self._ref_stamps is st:  # not rescheduled meanwhile by a new start event
+        if self._ref_stamps is st:  # not rescheduled meanwhile by a new plant run
             self._ref_i = i
             self._ref_next = st[i][0] if i < len(st) else NEVER
 

@@ -26,7 +26,7 @@
     persistent_threshold: 5.7616928586381164e-11
     # a finite float in [0, 2] s: after the loop was late (stamp gap, late stamp, plant stall): this long (+ the missed samples) no evidence switches on (hold_evidence; window by gimc study stall)
     evidence_hold_s: 0.2
-    # a str: a scenario file (docs/scenario-files.md): its reference_m events are applied at the measurement whose stamp is their plant time (sample 0: the plant's start event); '' = none
+    # a str: a scenario file (docs/scenario-files.md): its reference_m events are applied at the measurement whose stamp is their plant time (sample 0's stamp: the plant's plant_clock); '' = none
     scenario_file: ''
     # an int in [0, 99]: SCHED_FIFO priority of the measurement -> command thread (0: normal; refused without CAP_SYS_NICE / an rtprio limit: then a WARN and normal scheduling)
     rt_priority: 50

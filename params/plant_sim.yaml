@@ -34,7 +34,7 @@
     true_state_every: 1
     # a bool: hold sample 0 until gap has wait_for_subscribers subscribers and coil_current a publisher, and until the controller answers (real time: a warm-up of at-rest samples before sample 0; lockstep: sample 0 re-sent)
     wait_for_controller: true
-    # an int in [1, 100]: with wait_for_controller: the gap subscribers to wait for (2 = the controller and a recorder, so the bag has sample 0); with a scenario file as many events subscribers too
+    # an int in [1, 100]: with wait_for_controller: the gap subscribers to wait for (2 = the controller and a recorder, so the bag has sample 0); with a scenario file as many plant_clock subscribers too
     wait_for_subscribers: 1
     # a str: a scenario file (docs/scenario-files.md): its plant: values are set at start, its plant events applied at their samples (the same sample as offline; lockstep: reproducible run to run); '' = none
     scenario_file: ''

@@ -137,7 +137,8 @@ class PlantHotPath:
         self._sync_book()
         self.outbox.post("warning", f"plant stalled {self.ticks.over_ns * 1e-6:.1f} ms: schedule moved "
                          f"on by {skip * 1e-6:.0f} ms", {"kind": "stall", "t_s": self.sim.t_s,
-                         "late_s": self.ticks.over_ns * 1e-9, "skipped_s": skip * 1e-9})
+                         "late_s": self.ticks.over_ns * 1e-9, "skipped_s": skip * 1e-9,
+                         "skipped_ns": skip})
 
     def _record_lateness(self, k: int, late: int) -> None:
         """Once per sample (Python path; plantio.c record_late on the native one): the wake-up

@@ -49,7 +49,7 @@ from gimc_ros.ros.process import (
     serve,
     start_failed,
 )
-from gimc_ros.ros.qos import DIAG_QOS, EVENTS_QOS, LOOP_READER_QOS, SENSOR_QOS
+from gimc_ros.ros.qos import DIAG_QOS, EVENTS_QOS, LOOP_READER_QOS, SENSOR_QOS, STATE_QOS
 from gimc_ros.ros.specs import plant_specs
 from gimc_ros.sim.realtime import tune_thread_for_latency
 from gimc_ros.sim.simulator import SUBSTEPS, MaglevSimulator, SimConfig
@@ -102,6 +102,8 @@ class PlantSimNode(PlantHotPath, PlantStartup, PlantScenario, PlantStatus, Valid
         self.sim = self._make_sim(SimConfig(params=NOMINAL, seed=v["seed"], **{n: v[n] for n in RUNTIME if n != "mass_kg"}))
         self.sim.mass_kg = v["mass_kg"]
         self.pub_events = self.create_publisher(String, "events", EVENTS_QOS)
+        self.pub_clock = self.create_publisher(String, "plant_clock", STATE_QOS)
+        self._clock_state = None  #: what plant_clock says (executor side; the loop thread's before sample 0)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", DIAG_QOS)
         self.create_service(Trigger, "~/reset", self._on_reset)
         self.add_post_set_parameters_callback(self._post_set)
@@ -184,8 +186,15 @@ class PlantSimNode(PlantHotPath, PlantStartup, PlantScenario, PlantStatus, Valid
 
     def _event(self, d: dict) -> None:
         self.pub_events.publish(String(data=json.dumps(d)))
-        if d.get("kind") == "scenario":
+        kind = d.get("kind")
+        if kind == "scenario":
             self._reflect(d["name"], d["value"])
+        elif kind == "start":  # a state, latched on its own: the events history forgets
+            self._clock_state = {"timing": d["timing"], "stamp0_ns": d["stamp0_ns"], "skipped_ns": 0}
+            self.pub_clock.publish(String(data=json.dumps(self._clock_state)))
+        elif kind == "stall" and self._clock_state is not None:
+            self._clock_state["skipped_ns"] += d["skipped_ns"]
+            self.pub_clock.publish(String(data=json.dumps(self._clock_state)))
 
     # ---------------------------------------------------------------- the 1 kHz loop
     def _loop(self) -> None:
@@ -203,9 +212,9 @@ class PlantSimNode(PlantHotPath, PlantStartup, PlantScenario, PlantStatus, Valid
         raise_dds_threads(rt, node_log(self))
         if self.v["wait_for_controller"]:
             self._wait_for_peers()
-        # the start event goes out before sample 0 (published here, not through the outbox): the
-        # controller learns the timing and sample 0's stamp before the first measurement (lockstep
-        # waits START_LEAD_S for it; its stamps then run ahead of the wall clock)
+        # the start event and plant_clock go out before sample 0 (published here, not through the
+        # outbox): the controller learns the timing and sample 0's stamp before the first
+        # measurement (lockstep waits START_LEAD_S for it; its stamps then run ahead of the wall clock)
         self._wall_minus_mono = time.time_ns() - time.monotonic_ns()
         if self.lockstep:
             t0 = time.monotonic_ns() + int(START_LEAD_S * NS)

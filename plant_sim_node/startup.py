@@ -15,21 +15,21 @@ class PlantStartup:
     def _wait_for_peers(self) -> None:
         """Matched endpoints on both sides, not names in the graph (on a loaded machine the graph
         showed the controller ~1.6 s before its commands arrived). With a scenario file the
-        controller places its reference events from the start event (on ``events``), so as many
-        ``events`` readers as gap readers: an observer's reader alone once let the start event
+        controller places its reference events from sample 0's stamp (on ``plant_clock``), so as
+        many ``plant_clock`` readers as gap readers: an observer's reader alone once let the start
         reach a controller matched later, 6 samples after the reference step was due."""
         n = self.v["wait_for_subscribers"]
         scenario = bool(len(self.schedule) or self.v["scenario_file"])
         t_log = time.monotonic()
         while not self._stop.is_set():
             if (self.pub_gap.get_subscription_count() >= n and self.sub_cmd.get_publisher_count() > 0
-                    and (not scenario or self.pub_events.get_subscription_count() >= n)):
+                    and (not scenario or self.pub_clock.get_subscription_count() >= n)):
                 time.sleep(0.3)  # let discovery of the return path settle both ways
                 return
             if time.monotonic() - t_log > 5.0:
                 self.outbox.post("info", f"waiting for a controller: gap subscribers {self.pub_gap.get_subscription_count()}"
                                  f"/{n}, coil_current publishers {self.sub_cmd.get_publisher_count()}/1"
-                                 + (f", events subscribers {self.pub_events.get_subscription_count()}/{n}" if scenario else ""))
+                                 + (f", plant_clock subscribers {self.pub_clock.get_subscription_count()}/{n}" if scenario else ""))
                 t_log = time.monotonic()
             time.sleep(0.02)
 

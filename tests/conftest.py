@@ -163,16 +163,17 @@ def nodes(ros_domain, tmp_path):
 
 
 class Probe:
-    """Test-side observer: true_state (t_sim from the plant's latched 'start' event), events,
+    """Test-side observer: true_state (t_sim from the plant's latched plant_clock), events,
     active_controller, /diagnostics; parameter services through RosSession."""
 
     def __init__(self, session):
         self.s = session
         self.lock = threading.Lock()
         self.stamp0 = None
-        self._early = []  # true_state received before the 'start' event: (stamp_ns, gap, vel, current)
+        self._early = []  # true_state received before plant_clock: (stamp_ns, gap, vel, current)
         self.states = []  # (t_sim, gap, vel, current)
         self.events = []
+        self.clocks = []  # plant_clock messages, in order
         self.active = []  # (t_sim at reception, name)
         self.diag = {}  # node -> list of (stamp_s, values)
         from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -183,6 +184,7 @@ class Probe:
         session.node.create_subscription(JointState, "true_state", self._state,
                                          QoSProfile(depth=2000, reliability=ReliabilityPolicy.BEST_EFFORT))
         session.subscribe("events", self._event)
+        session.subscribe("plant_clock", self._clock)
         session.subscribe("active_controller", self._active)
         session.subscribe("/diagnostics", self._diag)
         # a raw gap reader: counts as a gap subscriber for the plant's wait_for_subscribers
@@ -201,19 +203,24 @@ class Probe:
         st = m.header.stamp
         ns = st.sec * 1_000_000_000 + st.nanosec
         with self.lock:
-            if self.stamp0 is None:  # the reliable 'start' event may match later than true_state
+            if self.stamp0 is None:  # the reliable plant_clock may match later than true_state
                 self._early.append((ns, m.position[0], m.velocity[0], m.effort[0]))
                 return
             self.states.append(((ns - self.stamp0) * 1e-9, m.position[0], m.velocity[0], m.effort[0]))
 
-    def _event(self, m):
-        e = json.loads(m.data)
+    def _clock(self, m):
+        stamp0 = int(json.loads(m.data)["stamp0_ns"])
         with self.lock:
-            if e.get("kind") == "start":
-                self.stamp0 = int(e["stamp0_ns"])
+            self.clocks.append(json.loads(m.data))
+            if stamp0 != self.stamp0:  # the first plant run, or a new one
+                self.stamp0 = stamp0
                 early = [((ns - self.stamp0) * 1e-9, *rest) for ns, *rest in self._early if ns >= self.stamp0]
                 self.states[:0] = early
                 self._early = []
+
+    def _event(self, m):
+        e = json.loads(m.data)
+        with self.lock:
             e["t_rx"] = self.states[-1][0] if self.states else -math.inf  # on t_sim's clock (stamps):
             self.events.append(e)  # an event's own t_s is the simulator's, which a stall skip holds back
 
@@ -243,8 +250,8 @@ class Probe:
     def _why_no_time(self, procs: NodeProcs | None) -> str:
         """What the probe has seen, and the nodes' last log lines: why t_sim did not advance."""
         with self.lock:
-            seen = (f"start event {'received' if self.stamp0 is not None else 'NOT received'}, "
-                    f"true_state {len(self.states)} (+{len(self._early)} before the start event), "
+            seen = (f"plant_clock {'received' if self.stamp0 is not None else 'NOT received'}, "
+                    f"true_state {len(self.states)} (+{len(self._early)} before plant_clock), "
                     f"events {[e.get('kind') for e in self.events][-10:]}")
         if procs is not None:
             for w, _, log in procs.procs:

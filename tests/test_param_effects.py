@@ -195,6 +195,7 @@ class Rig:
         self.s = RosSession("pytest_effects", domain=DOMAIN)
         self.tap = Tap(self.s.node)
         self.s.subscribe("events", self._on_event)
+        self.s.subscribe("plant_clock", self._on_clock)
         self.s.subscribe("active_controller", self._on_active)
         self.s.subscribe("/diagnostics", self._on_diag)
         from std_srvs.srv import Trigger
@@ -247,10 +248,12 @@ class Rig:
                 os.environ[k] = v
 
     # ---------------------------------------------------------------- callbacks (executor thread)
+    def _on_clock(self, m):
+        if self.tap.stamp0 is None:
+            self.tap.stamp0 = int(json.loads(m.data)["stamp0_ns"])
+
     def _on_event(self, m):
         e = json.loads(m.data)
-        if e.get("kind") == "start" and self.tap.stamp0 is None:
-            self.tap.stamp0 = int(e["stamp0_ns"])
         with self.lock:
             self.events.append(e)
 

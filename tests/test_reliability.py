@@ -96,7 +96,7 @@ def test_lost_plant_safe_state_then_reinitialised_on_return(nodes, probe):
     n_before = len(_active_names(probe))
     stamp0 = probe.stamp0
     nodes.start("plant", *REALTIME)
-    _wait(lambda: probe.stamp0 != stamp0, 30, "the new plant's start event")
+    _wait(lambda: probe.stamp0 != stamp0, 30, "the new plant's plant_clock")
     with probe.lock:
         probe.states.clear()
         probe.events[:] = [e for e in probe.events if e.get("kind") == "start"]

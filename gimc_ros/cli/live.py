@@ -33,6 +33,7 @@ class Live:
         s.subscribe("residual", self._r)
         s.subscribe("active_controller", self._active)
         s.subscribe("events", self._event)
+        s.subscribe("plant_clock", self._clock)
         s.subscribe("/diagnostics", self._diag)
         if count_gap:  # serialised, not converted: a counter (and a gap subscriber the plant can wait for)
             s.subscribe("gap", self._gap, raw=True)
@@ -43,7 +44,7 @@ class Live:
     def _state(self, m):
         st = m.header.stamp
         if self.stamp0_ns is None:
-            return  # the plant's 'start' event (latched) gives the stamp of sample 0
+            return  # the plant's plant_clock (latched) gives the stamp of sample 0
         self.t_plant = (st.sec * 1_000_000_000 + st.nanosec - self.stamp0_ns) * 1e-9
         self.true_gap, self.current = m.position[0], m.effort[0]
         if self.record:
@@ -72,9 +73,13 @@ class Live:
             e = json.loads(m.data)
         except ValueError:
             e = {"raw": m.data}
-        if e.get("kind") == "start":
-            self.stamp0_ns = int(e["stamp0_ns"])
         self.events.append(e)
+
+    def _clock(self, m):
+        try:
+            self.stamp0_ns = int(json.loads(m.data)["stamp0_ns"])
+        except (ValueError, KeyError, TypeError):
+            pass  # not this project's plant_clock: t_plant stays unknown
 
     def _diag(self, m):
         for st in m.status:

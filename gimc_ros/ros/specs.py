@@ -37,7 +37,7 @@ def plant_specs() -> list[ParamSpec]:
                   "bool", read_only=True),
         ParamSpec("wait_for_subscribers", 1, "with wait_for_controller: the gap subscribers to wait "
                   "for (2 = the controller and a recorder, so the bag has sample 0); with a scenario "
-                  "file as many events subscribers too", "int", lo=1,
+                  "file as many plant_clock subscribers too", "int", lo=1,
                   hi=100, read_only=True),
         ParamSpec("scenario_file", "", "a scenario file (docs/scenario-files.md): its plant: values are "
                   "set at start, its plant events applied at their samples (the same sample as offline; "
@@ -99,8 +99,8 @@ def controller_specs(threshold: float) -> list[ParamSpec]:
         ParamSpec("ramp_s", 0.0, "time over which q's gain moves between 0 and 1 on a switch",
                   lo=0.0, hi=10.0, unit="s"),
         ParamSpec("scenario_file", "", "a scenario file (docs/scenario-files.md): its reference_m events "
-                  "are applied at the measurement whose stamp is their plant time (sample 0: the plant's "
-                  "start event); '' = none", "str", read_only=True),
+                  "are applied at the measurement whose stamp is their plant time (sample 0's stamp: the "
+                  "plant's plant_clock); '' = none", "str", read_only=True),
         ParamSpec("rt_priority", 50, "SCHED_FIFO priority of the measurement -> command thread (0: normal; "
                   "refused without CAP_SYS_NICE / an rtprio limit: then a WARN and normal scheduling)", "int", lo=0, hi=99, read_only=True),
         ParamSpec("hot_path", "native", "the measurement -> command path: 'native' (C without the GIL, "

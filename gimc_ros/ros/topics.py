@@ -8,9 +8,11 @@ QoS kinds (profiles in :mod:`gimc_ros.ros.qos`):
 * ``sensor`` -- the 1 kHz streams: best effort, keep last, depth 1, volatile. A late sample must
   never be retransmitted (it would arrive behind the next one and delay it). The two readers that
   close the loop keep 10 (``LOOP_READER_QOS``): a burst after a hiccup is taken in order.
-* ``state`` -- a current state (``active_controller``): reliable, transient local, depth 1, so a
-  late subscriber gets the latest value only.
-* ``events`` -- a history (``events``): reliable, transient local, depth 50.
+* ``state`` -- a current state (``active_controller``, ``plant_clock``): reliable, transient
+  local, depth 1, so a late subscriber gets the latest value only.
+* ``events`` -- a history (``events``): reliable, transient local, depth 50. Nothing a late
+  joiner needs lives only here: a busy plant's ``late_command`` announcements push the oldest
+  out within a second (``plant_clock`` carries what the ``start`` event says).
 * ``diag`` -- ``/diagnostics``: the ROS default (reliable, volatile, depth 10).
 """
 from __future__ import annotations
@@ -38,6 +40,9 @@ TOPICS = {t.name: t for t in (
     Topic("switch_state", "std_msgs/msg/Bool", "sensor", "controller", "1 kHz", "switch on (q = Q f applied)"),
     Topic("true_state", "sensor_msgs/msg/JointState", "sensor", "plant_sim", "every `true_state_every`",
           "true gap `position[0]` (m), rate `velocity[0]` (m/s), applied current `effort[0]` (A)"),
+    Topic("plant_clock", "std_msgs/msg/String", "state", "plant_sim", "at start and after each stall skip",
+          "JSON: how the plant keeps time: `timing` (realtime, lockstep), `stamp0_ns` (sample 0's "
+          "stamp), `skipped_ns` (stall skips so far: stamps run ahead of samples by this)"),
     Topic("events", "std_msgs/msg/String", "events", "plant_sim", "on event",
           "JSON: start, param, reset, stall, late_command, touch, drop, release"),
     Topic("active_controller", "std_msgs/msg/String", "state", "controller", "on change",
