@@ -8,20 +8,7 @@ import json
 from std_msgs.msg import String
 
 from gimc_ros.control.plant import TS_S
-
-
-def parse_plant_clock(data: str) -> tuple[bool, int, int]:
-    """``plant_clock``'s JSON -> (lockstep, stamp0_ns, skipped_ns); ValueError names what is wrong."""
-    try:
-        c = json.loads(data)
-        timing, stamp0, skipped = c["timing"], c["stamp0_ns"], c["skipped_ns"]
-    except (ValueError, KeyError, TypeError) as e:
-        raise ValueError(f"plant_clock {data[:200]!r}: want JSON with timing, stamp0_ns, skipped_ns ({e!r})") from None
-    if timing not in ("realtime", "lockstep"):
-        raise ValueError(f"plant_clock timing {timing!r}: allowed realtime, lockstep")
-    if not all(type(v) is int and v >= 0 for v in (stamp0, skipped)):
-        raise ValueError(f"plant_clock stamp0_ns {stamp0!r}, skipped_ns {skipped!r}: want integers >= 0 (ns)")
-    return timing == "lockstep", stamp0, skipped
+from gimc_ros.ros import plant_clock
 
 
 class ControllerPlantEvents:
@@ -35,17 +22,17 @@ class ControllerPlantEvents:
         # current clock. In lockstep the pace of the measurements is the machine's, not the wall
         # clock's, so silence is not a lost peer.
         try:
-            lockstep, stamp0, skipped = parse_plant_clock(msg.data)
+            clock = plant_clock.parse(msg.data)
         except ValueError as e:
             self.get_logger().warning(f"ignored: {e}")
             return
-        nat = self.native
+        stamp0, skipped, nat = clock.stamp0_ns, clock.skipped_ns, self.native
         if stamp0 != self._clock_stamp0_ns:  # a new plant run: its schedule from its sample 0
             self._clock_stamp0_ns, self._clock_skipped_ns = stamp0, 0
             self._stamp_shift_ns = 0
-            self.plant_lockstep = lockstep
+            self.plant_lockstep = clock.lockstep
             if nat is not None:
-                self._native_post(("lockstep", float(lockstep), 0))
+                self._native_post(("lockstep", float(clock.lockstep), 0))
             if self._ref_events:
                 self._schedule_reference(stamp0)  # the shift starts at 0 again
                 if nat is not None:

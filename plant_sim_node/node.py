@@ -38,6 +38,7 @@ from gimc_ros.ros.cdr import RangePacker, StatePacker
 from gimc_ros.ros.hotpath import HotReader, HotWriter
 from gimc_ros.ros.outbox import Outbox
 from gimc_ros.ros.params import ValidatedNode
+from gimc_ros.ros.plant_clock import PlantClock
 from gimc_ros.ros.plant_native import Book, Run, StructRing
 from gimc_ros.ros.process import (
     RunProbe,
@@ -190,11 +191,12 @@ class PlantSimNode(PlantHotPath, PlantStartup, PlantScenario, PlantStatus, Valid
         if kind == "scenario":
             self._reflect(d["name"], d["value"])
         elif kind == "start":  # a state, latched on its own: the events history forgets
-            self._clock_state = {"timing": d["timing"], "stamp0_ns": d["stamp0_ns"], "skipped_ns": 0}
-            self.pub_clock.publish(String(data=json.dumps(self._clock_state)))
+            self._clock_state = PlantClock(d["timing"], d["stamp0_ns"], 0)
+            self.pub_clock.publish(String(data=self._clock_state.encode()))
         elif kind == "stall" and self._clock_state is not None:
-            self._clock_state["skipped_ns"] += d["skipped_ns"]
-            self.pub_clock.publish(String(data=json.dumps(self._clock_state)))
+            c = self._clock_state
+            self._clock_state = c._replace(skipped_ns=c.skipped_ns + d["skipped_ns"])
+            self.pub_clock.publish(String(data=self._clock_state.encode()))
 
     # ---------------------------------------------------------------- the 1 kHz loop
     def _loop(self) -> None:

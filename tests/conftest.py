@@ -209,9 +209,12 @@ class Probe:
             self.states.append(((ns - self.stamp0) * 1e-9, m.position[0], m.velocity[0], m.effort[0]))
 
     def _clock(self, m):
-        stamp0 = int(json.loads(m.data)["stamp0_ns"])
+        from gimc_ros.ros.plant_clock import parse
+
+        clock = parse(m.data)
+        stamp0 = clock.stamp0_ns
         with self.lock:
-            self.clocks.append(json.loads(m.data))
+            self.clocks.append(clock)
             if stamp0 != self.stamp0:  # the first plant run, or a new one
                 self.stamp0 = stamp0
                 early = [((ns - self.stamp0) * 1e-9, *rest) for ns, *rest in self._early if ns >= self.stamp0]

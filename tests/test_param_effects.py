@@ -249,8 +249,10 @@ class Rig:
 
     # ---------------------------------------------------------------- callbacks (executor thread)
     def _on_clock(self, m):
+        from gimc_ros.ros.plant_clock import parse
+
         if self.tap.stamp0 is None:
-            self.tap.stamp0 = int(json.loads(m.data)["stamp0_ns"])
+            self.tap.stamp0 = parse(m.data).stamp0_ns
 
     def _on_event(self, m):
         e = json.loads(m.data)

@@ -62,6 +62,7 @@ def test_a_late_controller_gets_the_plant_clock_after_the_events_history_forgot_
     from std_msgs.msg import String
     from test_nodes_e2e import last_diag
 
+    from gimc_ros.ros import plant_clock
     from gimc_ros.ros.qos import EVENTS_QOS, STATE_QOS
 
     nodes.start("plant", "-p", "wait_for_controller:=false")
@@ -81,14 +82,14 @@ def test_a_late_controller_gets_the_plant_clock_after_the_events_history_forgot_
     hist, clock = [], []
     node = probe.s.node
     node.create_subscription(String, "events", lambda m: hist.append(json.loads(m.data)), EVENTS_QOS)
-    node.create_subscription(String, "plant_clock", lambda m: clock.append(json.loads(m.data)), STATE_QOS)
+    node.create_subscription(String, "plant_clock", lambda m: clock.append(plant_clock.parse(m.data)), STATE_QOS)
     end = time.monotonic() + 20
     while len(hist) < 50 or not clock:
         assert time.monotonic() < end, f"late readers: {len(hist)} events, {len(clock)} plant_clock"
         time.sleep(0.05)
     assert "start" in [e.get("kind") for e in probe.events], "the probe, there from the start, saw it"
     assert "start" not in [e.get("kind") for e in hist], "the history kept the start: the test shows nothing"
-    assert clock[0]["stamp0_ns"] == probe.stamp0 and clock[0]["timing"] == "realtime", clock
+    assert clock[0].stamp0_ns == probe.stamp0 and clock[0].timing == "realtime", clock
     nodes.start("controller")
     end = time.monotonic() + 60
     while True:
@@ -109,8 +110,9 @@ def test_a_late_controller_gets_the_plant_clock_after_the_events_history_forgot_
     ('{"timing": "lockstep", "stamp0_ns": true, "skipped_ns": 0}', "stamp0_ns True"),
 ])
 def test_a_bad_plant_clock_is_refused_by_name(data, names):
-    from controller_node.plant_events import parse_plant_clock
+    from gimc_ros.ros.plant_clock import PlantClock, parse
 
     with pytest.raises(ValueError, match=re.escape(names)):
-        parse_plant_clock(data)
-    assert parse_plant_clock('{"timing": "lockstep", "stamp0_ns": 5, "skipped_ns": 2000000}') == (True, 5, 2_000_000)
+        parse(data)
+    c = PlantClock("lockstep", 5, 2_000_000)
+    assert parse(c.encode()) == c and c.lockstep and not c._replace(timing="realtime").lockstep

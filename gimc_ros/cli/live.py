@@ -5,6 +5,7 @@ import json
 import math
 import threading
 
+from ..ros import plant_clock
 from ..ros.session import RosSession, diag_values
 
 
@@ -77,8 +78,8 @@ class Live:
 
     def _clock(self, m):
         try:
-            self.stamp0_ns = int(json.loads(m.data)["stamp0_ns"])
-        except (ValueError, KeyError, TypeError):
+            self.stamp0_ns = plant_clock.parse(m.data).stamp0_ns
+        except ValueError:
             pass  # not this project's plant_clock: t_plant stays unknown
 
     def _diag(self, m):
