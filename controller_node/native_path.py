@@ -104,7 +104,7 @@ class ControllerNativePath:
         if self.trace is not None:
             self.trace.n = int(s["trace_rows"])
 
-    def _native_schedule(self) -> None:
-        """Executor side, on a new plant run's clock: the reference schedule to the loop."""
-        ops = [("ref_begin", 0, 0)] + [("ref_add", v, s) for s, v in self._ref_stamps] + [("ref_end", 0, 0)]
-        self._native_post(*ops)
+    def _native_schedule_ops(self) -> list:
+        """Executor side, on a new plant run's clock: the ops that give the loop the reference
+        schedule (C's ref_begin zeroes its stamp shift)."""
+        return [("ref_begin", 0, 0)] + [("ref_add", v, s) for s, v in self._ref_stamps] + [("ref_end", 0, 0)]

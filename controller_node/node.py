@@ -32,6 +32,7 @@ from gimc_ros.control.plant import NOMINAL, TS_S
 from gimc_ros.ros.cdr import BoolPacker, Float64Packer, JointStatePacker, unpack_range
 from gimc_ros.ros.diagnostics import Ring
 from gimc_ros.ros.hotpath import HotReader, HotWriter
+from gimc_ros.ros.native import MAX_REFERENCE_EVENTS
 from gimc_ros.ros.outbox import Outbox
 from gimc_ros.ros.params import ValidatedLifecycleNode
 from gimc_ros.ros.process import (
@@ -77,6 +78,9 @@ class ControllerNode(ControllerLifecycle, ControllerScenario, ControllerStatus, 
         self._declare_specs(controller_specs(load_threshold()))
         v = {n: self.get_parameter(n).value for n in self._specs}
         self._ref_events = self._load_scenario(v["scenario_file"])
+        if v["hot_path"] == "native" and len(self._ref_events) > MAX_REFERENCE_EVENTS:
+            raise ValueError(f"scenario_file {v['scenario_file']!r}: {len(self._ref_events)} reference_m events; "
+                             f"hot_path native takes at most {MAX_REFERENCE_EVENTS} (hot_path:=python any number)")
         if not v["stale_after_s"] < v["lost_peer_timeout_s"]:
             raise ValueError(f"stale_after_s = {v['stale_after_s']!r} must be below "
                              f"lost_peer_timeout_s = {v['lost_peer_timeout_s']!r}")

@@ -15,33 +15,32 @@ class ControllerPlantEvents:
     """Mixed into :class:`controller_node.node.ControllerNode`."""
 
     _clock_stamp0_ns = None  #: sample 0's stamp of the plant run the reference schedule is for
-    _clock_skipped_ns = 0  #: that run's stall skips already in ``_stamp_shift_ns``
 
     def _on_plant_clock(self, msg: String) -> None:
-        # latched (depth 1): a controller that joins late, or a plant that restarts, gives the
-        # current clock. In lockstep the pace of the measurements is the machine's, not the wall
-        # clock's, so silence is not a lost peer.
+        """Executor side: latched (depth 1), so a controller that joins late, or a plant that
+        restarts, gives the current clock. In lockstep the pace of the measurements is the
+        machine's, not the wall clock's, so silence is not a lost peer. ``_stamp_shift_ns`` is
+        the clock's ``skipped_ns``: the stamps moved on by it, the samples did not."""
         try:
             clock = plant_clock.parse(msg.data)
         except ValueError as e:
             self.get_logger().warning(f"ignored: {e}")
             return
-        stamp0, skipped, nat = clock.stamp0_ns, clock.skipped_ns, self.native
-        if stamp0 != self._clock_stamp0_ns:  # a new plant run: its schedule from its sample 0
-            self._clock_stamp0_ns, self._clock_skipped_ns = stamp0, 0
-            self._stamp_shift_ns = 0
+        skipped = clock.skipped_ns
+        if clock.stamp0_ns != self._clock_stamp0_ns:  # a new plant run: its schedule from its sample 0
+            self._clock_stamp0_ns = clock.stamp0_ns
             self.plant_lockstep = clock.lockstep
-            if nat is not None:
-                self._native_post(("lockstep", float(clock.lockstep), 0))
-            if self._ref_events:
-                self._schedule_reference(stamp0)  # the shift starts at 0 again
-                if nat is not None:
-                    self._native_schedule()
-        shift = skipped - self._clock_skipped_ns  # stamps moved on, samples did not
-        if shift:
-            self._clock_skipped_ns = skipped
-            self._stamp_shift_ns += shift
-            if nat is not None:
+            ops = [("lockstep", float(clock.lockstep), 0)]
+            if self._ref_events:  # the shift in before the schedule goes live, in one group for C
+                self._schedule_reference(clock.stamp0_ns, skipped)
+                ops += self._native_schedule_ops() + [("shift", 0, skipped)]
+            else:
+                self._stamp_shift_ns = skipped
+            if self.native is not None:
+                self._native_post(*ops)
+        elif skipped != self._stamp_shift_ns:  # a stall skip of this run
+            shift, self._stamp_shift_ns = skipped - self._stamp_shift_ns, skipped
+            if self.native is not None:
                 self._native_post(("shift", 0, shift))
 
     def _on_plant_event(self, msg: String) -> None:

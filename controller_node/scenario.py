@@ -28,14 +28,15 @@ class ControllerScenario:
         self.get_logger().info(f"scenario {sc.name!r} from {path}: {len(events)} reference events")
         return events
 
-    def _schedule_reference(self, stamp0: int) -> None:
-        """Executor side, on a new plant run's clock: the events' stamps from sample 0's."""
+    def _schedule_reference(self, stamp0: int, shift_ns: int) -> None:
+        """Executor side, on a new plant run's clock: the events' stamps from sample 0's, the
+        stamps already ``shift_ns`` ahead of the samples (its stall skips so far)."""
+        self._ref_next = NEVER  # first: the loop never reads a half-made schedule
         stamps = sorted(((stamp0 + sample_of(t) * TS_NS, i, v) for i, (t, v) in enumerate(self._ref_events)))
-        self._ref_next = NEVER
         self.reference_m = 0.0  # a (new) run of the file starts at X, as offline
         self._ref_stamps = [(s, v) for s, _, v in stamps]
         self._ref_i = 0
-        self._stamp_shift_ns = 0
+        self._stamp_shift_ns = shift_ns
         self._ref_next = self._ref_stamps[0][0]
 
     def _reference_due(self, sns: int) -> None:

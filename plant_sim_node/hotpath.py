@@ -138,7 +138,7 @@ class PlantHotPath:
         self.outbox.post("warning", f"plant stalled {self.ticks.over_ns * 1e-6:.1f} ms: schedule moved "
                          f"on by {skip * 1e-6:.0f} ms", {"kind": "stall", "t_s": self.sim.t_s,
                          "late_s": self.ticks.over_ns * 1e-9, "skipped_s": skip * 1e-9,
-                         "skipped_ns": skip})
+                         "skipped_total_ns": self.ticks.skipped_ns})
 
     def _record_lateness(self, k: int, late: int) -> None:
         """Once per sample (Python path; plantio.c record_late on the native one): the wake-up

@@ -193,9 +193,8 @@ class PlantSimNode(PlantHotPath, PlantStartup, PlantScenario, PlantStatus, Valid
         elif kind == "start":  # a state, latched on its own: the events history forgets
             self._clock_state = PlantClock(d["timing"], d["stamp0_ns"], 0)
             self.pub_clock.publish(String(data=self._clock_state.encode()))
-        elif kind == "stall" and self._clock_state is not None:
-            c = self._clock_state
-            self._clock_state = c._replace(skipped_ns=c.skipped_ns + d["skipped_ns"])
+        elif kind == "stall" and self._clock_state is not None:  # the loop's own total: none lost
+            self._clock_state = self._clock_state._replace(skipped_ns=d["skipped_total_ns"])
             self.pub_clock.publish(String(data=self._clock_state.encode()))
 
     # ---------------------------------------------------------------- the 1 kHz loop

@@ -145,3 +145,15 @@ def test_plant_command_parser_matches_unpack_command():
     for cut in range(12, len(long) - 1):  # every truncation: NaN or a value that is in the message
         v = lib.pio_effort0(long[:cut], cut)
         assert math.isnan(v) or v in (7.0,), (cut, v)
+
+
+def test_the_op_queue_size_is_the_c_one_and_holds_a_whole_reference_schedule():
+    """native.MAX_OPS is hotloop.c's; a scenario's largest reference schedule (refused above
+    MAX_REFERENCE_EVENTS on the native path) fits the queue in one group, and C's table."""
+    import re
+
+    src = native.SOURCE.read_text()
+    c = {k: int(v) for k, v in re.findall(r"#define (MAX_OPS|MAX_REFS) (\d+)", src)}
+    assert c["MAX_OPS"] == native.MAX_OPS
+    group = 1 + 1 + native.MAX_REFERENCE_EVENTS + 1 + 1  # lockstep, ref_begin, ref_add..., ref_end, shift
+    assert group < native.MAX_OPS and native.MAX_REFERENCE_EVENTS <= c["MAX_REFS"]

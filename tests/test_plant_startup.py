@@ -56,7 +56,8 @@ def test_scenario_start_waits_for_as_many_clock_readers_as_gap_readers(nodes, pr
 def test_a_late_controller_gets_the_plant_clock_after_the_events_history_forgot_the_start(nodes, probe):
     """The ``events`` history (depth 50) loses the start to 60 parameter events; a reader that
     joins then still gets sample 0's stamp from ``plant_clock`` (latched, depth 1), and so does a
-    controller started then (its /diagnostics know the plant's timing: 'unknown' without it)."""
+    controller started then (its /diagnostics know the plant's timing: 'unknown' without it). A
+    lockstep plant never skips, so its one plant_clock message is the latched one."""
     import json
 
     from std_msgs.msg import String
@@ -65,7 +66,7 @@ def test_a_late_controller_gets_the_plant_clock_after_the_events_history_forgot_
     from gimc_ros.ros import plant_clock
     from gimc_ros.ros.qos import EVENTS_QOS, STATE_QOS
 
-    nodes.start("plant", "-p", "wait_for_controller:=false")
+    nodes.start("plant", "-p", "timing:=lockstep", "-p", "wait_for_controller:=false")
     end = time.monotonic() + 30
     while probe.stamp0 is None:
         nodes.alive()
@@ -89,16 +90,17 @@ def test_a_late_controller_gets_the_plant_clock_after_the_events_history_forgot_
         time.sleep(0.05)
     assert "start" in [e.get("kind") for e in probe.events], "the probe, there from the start, saw it"
     assert "start" not in [e.get("kind") for e in hist], "the history kept the start: the test shows nothing"
-    assert clock[0].stamp0_ns == probe.stamp0 and clock[0].timing == "realtime", clock
+    assert clock[0].stamp0_ns == probe.stamp0 and clock[0].timing == "lockstep", clock
     nodes.start("controller")
     end = time.monotonic() + 60
     while True:
         _, v = last_diag(probe, "/controller", "plant_timing", timeout=60)
-        if v["plant_timing"] == "realtime":
+        if v["plant_timing"] == "lockstep":
             break
         assert time.monotonic() < end, f"the late controller's plant_timing {v['plant_timing']!r}"
         time.sleep(0.1)
     assert "ignored: plant_clock" not in nodes.log("controller")
+    assert len(probe.clocks) == len(clock) == 1, (probe.clocks, clock)
 
 
 @pytest.mark.parametrize("data, names", [
@@ -116,3 +118,101 @@ def test_a_bad_plant_clock_is_refused_by_name(data, names):
         parse(data)
     c = PlantClock("lockstep", 5, 2_000_000)
     assert parse(c.encode()) == c and c.lockstep and not c._replace(timing="realtime").lockstep
+
+
+def test_a_reference_schedule_too_long_for_the_native_loop_is_refused_by_count(nodes, tmp_path):
+    """More reference_m events than the native loop's op queue takes in one group: the controller
+    refuses the file at start, naming the count, the limit and the way out (it used to fail in
+    the plant_clock callback instead); with hot_path:=python it takes them."""
+    from gimc_ros.ros.native import MAX_REFERENCE_EVENTS
+
+    n = MAX_REFERENCE_EVENTS + 1
+    case = tmp_path / "many.yaml"
+    case.write_text("version: 1\nname: many\nduration_s: 1.0\nevents:\n"
+                    + "".join(f"  - {{t_s: {0.001 * (i + 1):.3f}, reference_m: {1e-6 * (i % 2)}}}\n" for i in range(n)))
+    p = nodes.start("controller", "-p", f"scenario_file:={case}")
+    assert p.wait(60) != 0
+    log = nodes.log("controller")
+    assert f"{n} reference_m events; hot_path native takes at most {MAX_REFERENCE_EVENTS} (hot_path:=python" in log, log[-2000:]
+    nodes.procs.clear()
+    nodes.start("controller", "-p", f"scenario_file:={case}", "-p", "hot_path:=python")
+    end = time.monotonic() + 60
+    while f"{n} reference events" not in nodes.log("controller"):
+        nodes.alive()
+        assert time.monotonic() < end, nodes.log("controller")[-2000:]
+        time.sleep(0.1)
+    time.sleep(1.0)
+    nodes.alive()
+
+
+class _Ops:
+    """The native loop's op queue, as the controller posts to it (groups in order)."""
+
+    def __init__(self):
+        self.groups = []
+
+    def post(self, items):
+        self.groups.append(list(items))
+
+
+def _controller_side(refs, native):
+    """The controller's plant_clock and scenario logic without a node (executor side)."""
+    from controller_node.native_path import ControllerNativePath
+    from controller_node.plant_events import ControllerPlantEvents
+    from controller_node.scenario import ControllerScenario
+    from gimc_ros.sim.schedule import NEVER
+
+    class Side(ControllerPlantEvents, ControllerScenario, ControllerNativePath):
+        def __init__(self):
+            self._ref_events, self.native, self.plant_lockstep = refs, native, None
+            self._stamp_shift_ns, self._ref_next, self._ref_stamps, self._ref_i = 0, NEVER, [], 0
+            self.reference_m, self.posted, self.warnings = 0.0, [], []
+
+        def get_logger(self):
+            return self
+
+        def warning(self, text):
+            self.warnings.append(text)
+
+        def _post_reference(self, value, sns):
+            self.posted.append((value, sns))
+
+    return Side()
+
+
+def test_the_reference_schedule_follows_the_plant_clock_through_skips_restarts_and_late_joins():
+    """Sample 0's stamp A, then skips of 2 and 3 ms, then a new run at B; and a controller that
+    joins at A with 7 ms already skipped. The Python schedule's shift is the clock's total; the
+    native loop gets the same, and with a new schedule in the same group of ops (C's ref_begin
+    zeroes its shift, so a shift in a later group would leave the schedule live unshifted)."""
+    from gimc_ros.ros.plant_clock import PlantClock
+
+    A, B, ms = 10**18, 2 * 10**18, 1_000_000
+    msg = lambda c: type("M", (), {"data": c.encode()})()  # noqa: E731
+    ops = _Ops()
+    side = _controller_side([(0.010, 0.001), (0.020, 0.0)], ops)
+    side._on_plant_clock(msg(PlantClock("realtime", A, 0)))
+    assert side.plant_lockstep is False and side._stamp_shift_ns == 0
+    assert side._ref_stamps == [(A + 10 * ms, 0.001), (A + 20 * ms, 0.0)] and side._ref_next == A + 10 * ms
+    assert ops.groups == [[("lockstep", 0.0, 0), ("ref_begin", 0, 0), ("ref_add", 0.001, A + 10 * ms),
+                           ("ref_add", 0.0, A + 20 * ms), ("ref_end", 0, 0), ("shift", 0, 0)]]
+    side._on_plant_clock(msg(PlantClock("realtime", A, 2 * ms)))
+    side._on_plant_clock(msg(PlantClock("realtime", A, 5 * ms)))
+    side._on_plant_clock(msg(PlantClock("realtime", A, 5 * ms)))  # the same clock again: nothing
+    assert side._stamp_shift_ns == 5 * ms and ops.groups[1:] == [[("shift", 0, 2 * ms)], [("shift", 0, 3 * ms)]]
+    # sample 10 is stamped 5 ms later than A + 10 ms: the step lands on it, not before
+    side._reference_due(A + 14 * ms - side._stamp_shift_ns)
+    assert side.posted == []
+    side._reference_due(A + 15 * ms - side._stamp_shift_ns)
+    assert side.posted == [(0.001, A + 10 * ms)] and side._ref_next == A + 20 * ms
+    side._on_plant_clock(msg(PlantClock("lockstep", B, 0)))  # a new plant run
+    assert side.plant_lockstep is True and side._stamp_shift_ns == 0 and side._ref_next == B + 10 * ms
+    assert ops.groups[-1][0] == ("lockstep", 1.0, 0) and ops.groups[-1][-1] == ("shift", 0, 0)
+    late = _controller_side([(0.010, 0.001)], _Ops())
+    late._on_plant_clock(msg(PlantClock("realtime", A, 7 * ms)))
+    assert late._stamp_shift_ns == 7 * ms and late.native.groups[0][-1] == ("shift", 0, 7 * ms)
+    bare = _controller_side([], _Ops())  # no scenario: the shift kept, no schedule sent
+    bare._on_plant_clock(msg(PlantClock("realtime", A, 7 * ms)))
+    assert bare._stamp_shift_ns == 7 * ms and bare.native.groups == [[("lockstep", 0.0, 0)]]
+    bare._on_plant_clock(type("M", (), {"data": '{"timing": "fast"}'})())
+    assert bare._stamp_shift_ns == 7 * ms and "ignored: plant_clock" in bare.warnings[0]

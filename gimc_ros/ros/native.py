@@ -31,6 +31,9 @@ OPS = ("stop", "commanding", "activate", "reset", "coil_off", "reference", "hold
        "step_threshold", "rule", "off_ratio", "dwell_s", "probe_s", "max_dwell_s", "hold_s", "quiet_s",
        "settle_s", "mode", "switch_init", "ramp_rate", "switch_reset")
 OP = {n: i for i, n in enumerate(OPS)}
+MAX_OPS = 256  #: hotloop.c's op queue (MAX_OPS there; tests/test_native.py checks)
+#: a scenario's reference schedule goes to the loop in one group of ops, with a few more beside it
+MAX_REFERENCE_EVENTS = MAX_OPS - 16
 EVENTS = ("stale", "lost", "back", "reset", "reference", "switch", "active")
 ACTIVE = ("K0", "K", "K0->K", "K->K0", "SAFE")
 _I64P = ctypes.POINTER(ctypes.c_int64)

@@ -1,5 +1,5 @@
 """``plant_clock``'s message: how the plant keeps time (plain JSON in a ``std_msgs/String``, no
-ROS import). Written by the plant at sample 0 and after each stall skip; read by the controller
+ROS import). Written by the plant just before sample 0 and after each stall skip; read by the controller
 (its lockstep watchdog, its reference schedule), ``gimc monitor`` / ``demo`` and the tests."""
 from __future__ import annotations
 

@@ -19,7 +19,7 @@ topic              type                         per sample
 ``true_state``     sensor_msgs/msg/JointState   true gap, velocity, applied current, stamp t_k
 =================  ===========================  ===================================================
 
-plus ``events``, ``active_controller`` and ``/diagnostics`` (on change / 1 Hz). The controller
+plus ``plant_clock``, ``events``, ``active_controller`` and ``/diagnostics`` (on change / 1 Hz). The controller
 publishes coil_current, residual, residual_f and switch_state together for each measurement,
 in that order, so the n-th residual belongs to the n-th answered measurement; the stamps of
 ``coil_current`` say which sample that was.
