@@ -110,7 +110,10 @@ class NodeProcs:
         module = {"plant": "plant_sim_node",
                   "controller": "controller_node",
                   "recorder": "gimc_ros.ros.recorder"}[which]
-        log = self.logdir / f"{which}.log"
+        log, i = self.logdir / f"{which}.log", 1
+        while log.exists():  # a restarted node: its own log, the first one's kept
+            i += 1
+            log = self.logdir / f"{which}-{i}.log"
         cmd = [sys.executable, "-m", module, "--executor", executor, *node_args]
         if ros_args:
             cmd += ["--ros-args", *ros_args]
@@ -120,7 +123,8 @@ class NodeProcs:
         return p
 
     def log(self, which: str) -> str:
-        for w, _, log in self.procs:
+        """The log of the latest ``which`` still in :attr:`procs`."""
+        for w, _, log in reversed(self.procs):
             if w == which:
                 return log.read_text()
         return ""

@@ -21,7 +21,7 @@ def _wait(pred, timeout, what):
         if v:
             return v
         time.sleep(0.005)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+    raise AssertionError(f"timed out after {timeout} s waiting for {what() if callable(what) else what}")
 
 
 def _wait_levitated(probe, nodes, window_s=0.5, timeout=20.0):
@@ -51,6 +51,12 @@ def _contacts_since(probe, t_s):
 def _forget(nodes, proc):
     """A process the test killed on purpose: no longer one whose death is a failure."""
     nodes.procs = [t for t in nodes.procs if t[1] is not proc]
+
+
+def _both_diags(probe) -> str:
+    """The latest /diagnostics of both nodes, for a failure's message."""
+    with probe.lock:
+        return "; ".join(f"{n}: {v[-1][1]}" for n, v in probe.diag.items() if n in ("/plant_sim", "/controller") and v)
 
 
 def _active_names(probe):
@@ -146,8 +152,17 @@ def test_lost_controller_plant_reports_drop_reset_and_new_controller_catches(nod
             diag = probe.diag.get("/controller", [])[n_diag:]
         return "K0" in _active_names(probe)[n_active:] or any(d.get("active_controller") == "K0" for _, d in diag)
 
-    # ... then it catches the ball from its stop
+    def answered():
+        return last_diag(probe, "/plant_sim", "answered", timeout=10.0)[1]["answered"]
+
+    # ... then, once its commands reach the plant, a reset puts the ball back at X and it holds it
     _wait(restarted, 60.0, "the restarted controller")
+    # its commands reach the plant (once, in a clean-clone series run, none had arrived when the
+    # plant was reset 4.4 s after the new controller's activation: the applied current stayed at
+    # the reset's; the diagnostics now say which side was silent)
+    n_answered = answered()
+    _wait(lambda: answered() > n_answered + 500, 60.0,
+          lambda: "the plant's answered count to grow by 500 after the restart: " + _both_diags(probe))
     time.sleep(1.5)
     resp = probe.s.call(Trigger, "/plant_sim/reset", Trigger.Request(), timeout=10.0)
     assert resp is not None and resp.success
@@ -165,7 +180,7 @@ def test_lost_controller_plant_reports_drop_reset_and_new_controller_catches(nod
     g = probe.gaps(probe.t_sim - 1.0)
     # the controller's commands really act after the reset (a reset that broke the command
     # timing left the coil at its reset current while the ball sat at X for seconds)
-    assert np.std(g[:, 3]) > 1e-3, f"applied current constant after the reset: {np.std(g[:, 3])}"
+    assert np.std(g[:, 3]) > 1e-3, f"applied current constant after the reset: {np.std(g[:, 3])}; {_both_diags(probe)}"
     print(f"ball on a stop {fall_s * 1e3:.0f} ms after the controller died")
 
 
