@@ -122,6 +122,10 @@ class NodeProcs:
         self.procs.append((which, p, log))
         return p
 
+    def forget(self, proc: subprocess.Popen) -> None:
+        """A process the test stopped or killed on purpose: its exit is no longer a failure."""
+        self.procs = [t for t in self.procs if t[1] is not proc]
+
     def log(self, which: str) -> str:
         """The log of the latest ``which`` still in :attr:`procs`."""
         for w, _, log in reversed(self.procs):

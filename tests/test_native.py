@@ -147,13 +147,24 @@ def test_plant_command_parser_matches_unpack_command():
         assert math.isnan(v) or v in (7.0,), (cut, v)
 
 
-def test_the_op_queue_size_is_the_c_one_and_holds_a_whole_reference_schedule():
-    """native.MAX_OPS is hotloop.c's; a scenario's largest reference schedule (refused above
-    MAX_REFERENCE_EVENTS on the native path) fits the queue in one group, and C's table."""
+def test_the_op_queue_size_is_the_c_one_and_holds_a_whole_reference_schedule(design):
+    """native.MAX_OPS is hotloop.c's; the group a new plant run's clock posts for a scenario's
+    largest reference schedule (refused above MAX_REFERENCE_EVENTS on the native path) fits the
+    queue beside a configuration sync and the holds of a whole replayed events history, and C's
+    table takes the schedule."""
     import re
+
+    from test_plant_startup import _controller_side, _Ops
+
+    from gimc_ros.ros.plant_clock import PlantClock
+    from gimc_ros.ros.qos import EVENTS_QOS
 
     src = native.SOURCE.read_text()
     c = {k: int(v) for k, v in re.findall(r"#define (MAX_OPS|MAX_REFS) (\d+)", src)}
-    assert c["MAX_OPS"] == native.MAX_OPS
-    group = 1 + 1 + native.MAX_REFERENCE_EVENTS + 1 + 1  # lockstep, ref_begin, ref_add..., ref_end, shift
-    assert group < native.MAX_OPS and native.MAX_REFERENCE_EVENTS <= c["MAX_REFS"]
+    assert c["MAX_OPS"] == native.MAX_OPS and native.MAX_REFERENCE_EVENTS <= c["MAX_REFS"]
+    ops = _Ops()
+    side = _controller_side([(0.001 * (i + 1), 0.0) for i in range(native.MAX_REFERENCE_EVENTS)], ops)
+    side._on_plant_clock(type("M", (), {"data": PlantClock("realtime", 10**18, 5_000_000).encode()})())
+    (group,) = ops.groups
+    sync = native.config_ops(GimcStepper(design, load_threshold())) + [("switch_reset", 0, 0)]
+    assert len(group) + len(sync) + EVENTS_QOS.depth <= native.MAX_OPS, (len(group), len(sync))

@@ -134,15 +134,14 @@ def test_a_reference_schedule_too_long_for_the_native_loop_is_refused_by_count(n
     assert p.wait(60) != 0
     log = nodes.log("controller")
     assert f"{n} reference_m events; hot_path native takes at most {MAX_REFERENCE_EVENTS} (hot_path:=python" in log, log[-2000:]
-    nodes.procs.clear()
+    nodes.forget(p)
     nodes.start("controller", "-p", f"scenario_file:={case}", "-p", "hot_path:=python")
     end = time.monotonic() + 60
-    while f"{n} reference events" not in nodes.log("controller"):
+    while "activated: commanding the coil" not in nodes.log("controller"):  # after the refusal's place
         nodes.alive()
         assert time.monotonic() < end, nodes.log("controller")[-2000:]
         time.sleep(0.1)
-    time.sleep(1.0)
-    nodes.alive()
+    assert f"{n} reference events" in nodes.log("controller") and "takes at most" not in nodes.log("controller")
 
 
 class _Ops:
@@ -158,14 +157,14 @@ class _Ops:
 def _controller_side(refs, native):
     """The controller's plant_clock and scenario logic without a node (executor side)."""
     from controller_node.native_path import ControllerNativePath
+    from controller_node.node import ControllerNode
     from controller_node.plant_events import ControllerPlantEvents
     from controller_node.scenario import ControllerScenario
-    from gimc_ros.sim.schedule import NEVER
 
     class Side(ControllerPlantEvents, ControllerScenario, ControllerNativePath):
         def __init__(self):
-            self._ref_events, self.native, self.plant_lockstep = refs, native, None
-            self._stamp_shift_ns, self._ref_next, self._ref_stamps, self._ref_i = 0, NEVER, [], 0
+            ControllerNode._init_state(self)  # the node's own fields, as at its construction
+            self._ref_events, self.native = refs, native
             self.reference_m, self.posted, self.warnings = 0.0, [], []
 
         def get_logger(self):

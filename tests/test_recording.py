@@ -179,7 +179,7 @@ def test_recorder_receive_paths_record_the_same_bytes(nodes, ros_domain, tmp_pat
                 time.sleep(0.001)
             time.sleep(0.5)
             assert _stop(rec) == 0, nodes.log("recorder")[-3000:]
-            nodes.procs = [t for t in nodes.procs if t[1] is not rec]
+            nodes.forget(rec)
             stats = json.loads(st.read_text())
             bag = read_bag(out)
             got = [(m.header.stamp.sec, m.header.stamp.nanosec, np.float32(m.range)) for m in bag.messages[bag.topic("gap")]]

@@ -48,11 +48,6 @@ def _contacts_since(probe, t_s):
     return [e for e in probe.contacts() if e["t_rx"] >= t_s]
 
 
-def _forget(nodes, proc):
-    """A process the test killed on purpose: no longer one whose death is a failure."""
-    nodes.procs = [t for t in nodes.procs if t[1] is not proc]
-
-
 def _both_diags(probe) -> str:
     """The latest /diagnostics of both nodes, for a failure's message."""
     with probe.lock:
@@ -97,7 +92,7 @@ def test_lost_plant_safe_state_then_reinitialised_on_return(nodes, probe):
     _wait(lambda: last_diag(probe, "/controller", "lost_peer")[1]["lost_peer"] in (True, "True"), 5.0,
           "lost_peer on /diagnostics")
     plant.wait(5)
-    _forget(nodes, plant)
+    nodes.forget(plant)
     # a new plant: the controller re-initialises its states and levitates the ball again
     n_before = len(_active_names(probe))
     stamp0 = probe.stamp0
@@ -138,11 +133,12 @@ def test_lost_controller_plant_reports_drop_reset_and_new_controller_catches(nod
     _wait(lambda: _contacts_since(probe, t_up), 5.0, "a touch/drop event from the plant")
     fall_s = time.monotonic() - t_kill
     ctl.wait(5)
-    _forget(nodes, ctl)
+    nodes.forget(ctl)
     n_active = len(_active_names(probe))
     with probe.lock:
         n_diag = len(probe.diag.get("/controller", []))
     nodes.start("controller")
+    t_new = time.monotonic()
 
     def restarted():
         # the new controller is up: its latched active_controller, or its /diagnostics saying so
@@ -161,8 +157,9 @@ def test_lost_controller_plant_reports_drop_reset_and_new_controller_catches(nod
     # plant was reset 4.4 s after the new controller's activation: the applied current stayed at
     # the reset's; the diagnostics now say which side was silent)
     n_answered = answered()
-    _wait(lambda: answered() > n_answered + 500, 60.0,
+    _wait(lambda: answered() > n_answered + 500, 30.0,
           lambda: "the plant's answered count to grow by 500 after the restart: " + _both_diags(probe))
+    answer_s = time.monotonic() - t_new
     time.sleep(1.5)
     resp = probe.s.call(Trigger, "/plant_sim/reset", Trigger.Request(), timeout=10.0)
     assert resp is not None and resp.success
@@ -181,7 +178,8 @@ def test_lost_controller_plant_reports_drop_reset_and_new_controller_catches(nod
     # the controller's commands really act after the reset (a reset that broke the command
     # timing left the coil at its reset current while the ball sat at X for seconds)
     assert np.std(g[:, 3]) > 1e-3, f"applied current constant after the reset: {np.std(g[:, 3])}; {_both_diags(probe)}"
-    print(f"ball on a stop {fall_s * 1e3:.0f} ms after the controller died")
+    print(f"ball on a stop {fall_s * 1e3:.0f} ms after the controller died; "
+          f"500 answers of the new one {answer_s:.1f} s after its start")
 
 
 def test_host_freeze_of_both_nodes_is_not_a_lost_peer(nodes, probe):

@@ -32,8 +32,10 @@ OPS = ("stop", "commanding", "activate", "reset", "coil_off", "reference", "hold
        "settle_s", "mode", "switch_init", "ramp_rate", "switch_reset")
 OP = {n: i for i, n in enumerate(OPS)}
 MAX_OPS = 256  #: hotloop.c's op queue (MAX_OPS there; tests/test_native.py checks)
-#: a scenario's reference schedule goes to the loop in one group of ops, with a few more beside it
-MAX_REFERENCE_EVENTS = MAX_OPS - 16
+#: a scenario's reference schedule goes to the loop in one group of ops (lockstep, ref_begin, the
+#: events, ref_end, shift: 4 + n), while a configuration sync (16 ops) and the evidence holds of
+#: a replayed events history (50: its depth) may be queued already; tests/test_native.py checks
+MAX_REFERENCE_EVENTS = MAX_OPS - 4 - 16 - 50 - 10
 EVENTS = ("stale", "lost", "back", "reset", "reference", "switch", "active")
 ACTIVE = ("K0", "K", "K0->K", "K->K0", "SAFE")
 _I64P = ctypes.POINTER(ctypes.c_int64)
