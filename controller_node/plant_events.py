@@ -44,19 +44,17 @@ class ControllerPlantEvents:
                 self._native_post(("shift", 0, shift))
 
     def _on_plant_event(self, msg: String) -> None:
-        if '"stall"' in msg.data:  # the plant's own process stalled: the next samples are suspect
-            try:
-                n = max(1, int(round(float(json.loads(msg.data)["skipped_s"]) / TS_S)))
-            except (ValueError, KeyError, TypeError):
-                n = 1
-            self._plant_stall_n = max(self._plant_stall_n, n)
-            if self.native is not None:
-                self._native_post(("hold", 0, n))
+        """Executor side: an evidence hold of the samples the loop itself made suspect."""
+        if '"stall"' in msg.data:  # the plant's own process stalled: the skipped samples, rounded
+            key, samples = "skipped_s", round
         elif '"late_command"' in msg.data:  # a command reached the plant late: its transient is not evidence
-            try:
-                n = max(1, int(float(json.loads(msg.data)["late_s"]) / TS_S))
-            except (ValueError, KeyError, TypeError):
-                n = 1
-            self._plant_stall_n = max(self._plant_stall_n, n)
-            if self.native is not None:
-                self._native_post(("hold", 0, n))
+            key, samples = "late_s", int
+        else:
+            return
+        try:
+            n = max(1, int(samples(float(json.loads(msg.data)[key]) / TS_S)))
+        except (ValueError, KeyError, TypeError):
+            n = 1
+        self._plant_stall_n = max(self._plant_stall_n, n)
+        if self.native is not None:
+            self._native_post(("hold", 0, n))

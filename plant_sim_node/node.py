@@ -190,11 +190,11 @@ class PlantSimNode(PlantHotPath, PlantStartup, PlantScenario, PlantStatus, Valid
         kind = d.get("kind")
         if kind == "scenario":
             self._reflect(d["name"], d["value"])
-        elif kind == "start":  # a state, latched on its own: the events history forgets
-            self._clock_state = PlantClock(d["timing"], d["stamp0_ns"], 0)
-            self.pub_clock.publish(String(data=self._clock_state.encode()))
-        elif kind == "stall" and self._clock_state is not None:  # the loop's own total: none lost
-            self._clock_state = self._clock_state._replace(skipped_ns=d["skipped_total_ns"])
+        elif kind == "start" or (kind == "stall" and self._clock_state is not None):
+            # a state, latched on its own (the events history forgets); a stall's total is the
+            # loop's own, so none is lost with an event
+            self._clock_state = (PlantClock(d["timing"], d["stamp0_ns"], 0) if kind == "start"
+                                 else self._clock_state._replace(skipped_ns=d["skipped_total_ns"]))
             self.pub_clock.publish(String(data=self._clock_state.encode()))
 
     # ---------------------------------------------------------------- the 1 kHz loop

@@ -220,11 +220,10 @@ class Probe:
         from gimc_ros.ros.plant_clock import parse
 
         clock = parse(m.data)
-        stamp0 = clock.stamp0_ns
         with self.lock:
             self.clocks.append(clock)
-            if stamp0 != self.stamp0:  # the first plant run, or a new one
-                self.stamp0 = stamp0
+            if clock.stamp0_ns != self.stamp0:  # the first plant run, or a new one
+                self.stamp0 = clock.stamp0_ns
                 early = [((ns - self.stamp0) * 1e-9, *rest) for ns, *rest in self._early if ns >= self.stamp0]
                 self.states[:0] = early
                 self._early = []
