@@ -227,7 +227,8 @@ class PlantSimNode(PlantHotPath, PlantStartup, PlantScenario, PlantStatus, Valid
         self._event({"kind": "start", "t_s": 0.0, "stamp0_ns": self._t0_wall, "timing": self.timing})
         self.outbox.post("info", "plant_sim: sample 0, simulation running")
         if self.lockstep:
-            time.sleep(START_LEAD_S)
+            self._await_clock_acked()
+            time.sleep(max(0, t0 - time.monotonic_ns()) / NS)  # the rest of START_LEAD_S, if any
         self.ticks.start(t0)
         self._sync_book()  # started: commands count from here
         one = self._sample_lockstep if self.lockstep else self._sample_run if self.io else self._sample_python

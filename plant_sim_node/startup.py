@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import time
 
+from rclpy.duration import Duration
+
 from gimc_ros.sim.realtime import DeadlineSleeper
 
 NS = 1_000_000_000
+CLOCK_ACK_S = 5.0  #: lockstep: how long sample 0 waits for plant_clock's acknowledgements
 
 
 class PlantStartup:
@@ -32,6 +35,22 @@ class PlantStartup:
                                  + (f", plant_clock subscribers {self.pub_clock.get_subscription_count()}/{n}" if scenario else ""))
                 t_log = time.monotonic()
             time.sleep(0.02)
+
+    def _await_clock_acked(self) -> None:
+        """Lockstep, before sample 0: the plant_clock just published acknowledged by every reader
+        matched (it is reliable), so the controller has it before its first measurement. Matched
+        on the plant's side is not matched on the reader's: beside a CPU hog a controller once got
+        it ~250 ms late, after sample 318, measured lockstep stamps as late and missed its
+        reference step at sample 100. At most ``CLOCK_ACK_S``, then a WARN and on."""
+        t_end = time.monotonic() + CLOCK_ACK_S
+        while not self._stop.is_set():
+            if self.pub_clock.wait_for_all_acked(Duration(nanoseconds=20_000_000)):
+                return
+            if time.monotonic() > t_end:
+                self.outbox.post("warning", f"plant_clock not acknowledged by all its readers within {CLOCK_ACK_S} s: "
+                                 "sample 0 goes out anyway (a reader that has not got it runs without the "
+                                 "plant's timing and scenario clock)")
+                return
 
     def _hold_sample0(self, timeout_ns: int) -> None:
         """Lockstep: sample 0 is held until answered (the controller may not be active yet): sent

@@ -53,6 +53,61 @@ def test_scenario_start_waits_for_as_many_clock_readers_as_gap_readers(nodes, pr
         time.sleep(0.05)
 
 
+def test_lockstep_sample0_waits_for_every_plant_clock_reader_to_acknowledge(nodes, probe, tmp_path):
+    """A plant_clock reader matched on the plant's side but not acknowledging (its process
+    stopped, as a controller starved of CPU is): the lockstep plant holds sample 0 for
+    ``CLOCK_ACK_S``, then WARNs and goes on; the probe, which did acknowledge, gets the gap
+    after that. Without the wait a loaded controller once got the clock 250 ms late (after
+    sample 318) and missed its reference step: a lockstep run that differed."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from conftest import node_env
+    from sensor_msgs.msg import JointState, Range
+
+    from gimc_ros.ros.qos import SENSOR_QOS
+    from plant_sim_node.startup import CLOCK_ACK_S
+
+    case = tmp_path / "startup.yaml"
+    case.write_text(CASE)
+    reader = subprocess.Popen(
+        [sys.executable, "-c", "import rclpy; from std_msgs.msg import String; "
+         "from gimc_ros.ros.qos import STATE_QOS; rclpy.init(); n = rclpy.create_node('clock_reader'); "
+         "n.create_subscription(String, 'plant_clock', lambda m: None, STATE_QOS); rclpy.spin(n)"],
+        env=node_env(nodes.domain), start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        node = probe.s.node
+        gaps = []
+        node.create_subscription(Range, "gap", lambda b: gaps.append(time.monotonic()), SENSOR_QOS, raw=True)
+        nodes.start("plant", "-p", "timing:=lockstep", "-p", "wait_for_subscribers:=2", "-p", f"scenario_file:={case}")
+        end = time.monotonic() + 60
+        while "coil_current publishers 0/1, plant_clock subscribers 2/2" not in nodes.log("plant"):
+            nodes.alive()
+            assert reader.poll() is None, f"the clock reader exited with {reader.returncode}"
+            assert time.monotonic() < end, "the plant never matched both clock readers:\n" + nodes.log("plant")[-2000:]
+            time.sleep(0.1)
+        os.kill(reader.pid, signal.SIGSTOP)  # matched, and from now on acknowledges nothing
+        node.create_publisher(JointState, "coil_current", SENSOR_QOS)  # the last thing the plant waits for
+        end = time.monotonic() + 60
+        while probe.stamp0 is None:
+            nodes.alive()
+            assert time.monotonic() < end, "no plant_clock:\n" + nodes.log("plant")[-2000:]
+            time.sleep(0.01)
+        t_clock = time.monotonic()
+        warn = "plant_clock not acknowledged by all its readers"
+        while not gaps or warn not in nodes.log("plant"):
+            nodes.alive()
+            assert time.monotonic() < t_clock + CLOCK_ACK_S + 60, (len(gaps), nodes.log("plant")[-2000:])
+            time.sleep(0.05)
+        # the probe had the clock at once; sample 0 came only after the wait for the stopped reader
+        assert gaps[0] - t_clock > 0.5 * CLOCK_ACK_S, (gaps[0] - t_clock, CLOCK_ACK_S)
+    finally:
+        os.kill(reader.pid, signal.SIGKILL)
+        reader.wait(10)
+
+
 def test_a_late_controller_gets_the_plant_clock_after_the_events_history_forgot_the_start(nodes, probe):
     """The ``events`` history (depth 50) loses the start to 60 parameter events; a reader that
     joins then still gets sample 0's stamp from ``plant_clock`` (latched, depth 1), and so does a
