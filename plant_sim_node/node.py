@@ -190,12 +190,15 @@ class PlantSimNode(PlantHotPath, PlantStartup, PlantScenario, PlantStatus, Valid
         kind = d.get("kind")
         if kind == "scenario":
             self._reflect(d["name"], d["value"])
-        elif kind == "start" or (kind == "stall" and self._clock_state is not None):
-            # a state, latched on its own (the events history forgets); a stall's total is the
-            # loop's own, so none is lost with an event
-            self._clock_state = (PlantClock(d["timing"], d["stamp0_ns"], 0) if kind == "start"
-                                 else self._clock_state._replace(skipped_ns=d["skipped_total_ns"]))
-            self.pub_clock.publish(String(data=self._clock_state.encode()))
+        elif kind == "start":
+            self._publish_clock(PlantClock(d["timing"], d["stamp0_ns"], 0))
+        elif kind == "stall" and self._clock_state is not None:  # the loop's own total: none lost with an event
+            self._publish_clock(self._clock_state._replace(skipped_ns=d["skipped_total_ns"]))
+
+    def _publish_clock(self, clock: PlantClock) -> None:
+        """``plant_clock``: a state, latched on its own (the events history forgets)."""
+        self._clock_state = clock
+        self.pub_clock.publish(String(data=clock.encode()))
 
     # ---------------------------------------------------------------- the 1 kHz loop
     def _loop(self) -> None:
