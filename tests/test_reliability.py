@@ -71,14 +71,22 @@ def test_lost_plant_safe_state_then_reinitialised_on_return(nodes, probe):
     t_kill, t_kill_wall = time.monotonic(), time.time()
 
     def stale_report():
+        """The stamp of the first report of the last stale episode (stale reports with no
+        stale=False between them): a host stall just before the kill may have begun it (beside a
+        CPU hog, once 6 ms before the kill)."""
+        first = None
         with probe.lock:
-            st = [s for s, v in probe.diag.get("/controller", [])[n_diag:] if v.get("stale") is True]
-        return st[0] if st else None
+            for s, v in probe.diag.get("/controller", [])[n_diag:]:
+                first = (first if first is not None else s) if v.get("stale") is True else None
+        return first
 
     # the controller's own time of notice: the stamp of the status it publishes at once
-    notice_s = _wait(stale_report, 5.0, "the controller's stale report on /diagnostics") - t_kill_wall
+    _wait(stale_report, 5.0, "the controller's stale report on /diagnostics")
     _wait(lambda: "SAFE" in _active_names(probe)[n_kill:], 5.0, "the controller's SAFE state")
     detect_s = time.monotonic() - t_kill
+    first = stale_report()  # the episode that SAFE ended, now that it has
+    assert first is not None, "the stale report went away before SAFE"
+    notice_s = first - t_kill_wall
     # the order is the invariant: noticed (stale) no later than the safe state, and both within
     # a bound: not before lost_peer_timeout_s (0.5 s). Alone this run noticed in 20-35 ms and was
     # SAFE at 250-260 ms with the old 0.25 s timeout; inside a full CI run both came at ~1.07 s
@@ -88,7 +96,9 @@ def test_lost_plant_safe_state_then_reinitialised_on_return(nodes, probe):
     # the figures are reported, not asserted
     with probe.lock:
         seen = [(round(st - t_kill_wall, 3), v.get("stale"), v.get("lost_peer")) for st, v in probe.diag.get("/controller", [])[n_diag:]]
-    assert 0.0 < notice_s <= detect_s + 0.05 and 0.49 <= detect_s < 2.5, (notice_s, detect_s, seen)
+    # noticed no earlier than a stall the kill could have begun in (lost_peer_timeout_s 0.5 s: a
+    # longer one would have been a lost peer before the kill), no later than the safe state
+    assert -0.5 < notice_s <= detect_s + 0.05 and 0.49 <= detect_s < 2.5, (notice_s, detect_s, seen)
     _wait(lambda: last_diag(probe, "/controller", "lost_peer")[1]["lost_peer"] in (True, "True"), 5.0,
           "lost_peer on /diagnostics")
     plant.wait(5)
