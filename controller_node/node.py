@@ -64,7 +64,8 @@ MISSED_GAP_NS = TS_NS * 3 // 2  #: a stamp gap this long means samples were miss
 #: a measurement older than this when taken means the loop itself stalled (5 ms: the plant's own
 #: stall limit and the shortest stall of the hold-window study; the latency jitter below it is
 #: covered by the thresholds' calibration, and holding on every late sample kept the detector
-#: held for long stretches on a loaded machine)
+#: held for long stretches on a loaded machine). Only with a real-time plant (lockstep stamps are
+#: not wall time); before plant_clock is applied, only from the armed sample on (docs/reliability.md)
 LATE_STAMP_NS = 5 * TS_NS
 NS = 1_000_000_000
 PROBE_CAPACITY = 600_000  #: --stats-out: 10 min at 1 kHz, preallocated
@@ -324,8 +325,9 @@ class ControllerNode(ControllerLifecycle, ControllerScenario, ControllerStatus, 
                 self.out_of_order += 1
         if sns > last:
             self._last_stamp = sns
-        if not self.plant_lockstep and t_rx - sns > LATE_STAMP_NS:  # lockstep stamps are not wall time
-            late += (t_rx - sns) // TS_NS
+        if t_rx - sns > LATE_STAMP_NS and (self.plant_lockstep is False
+                                           or (self.plant_lockstep is None and self.stepper.k >= self.stepper.arm_k)):
+            late += (t_rx - sns) // TS_NS  # lockstep stamps are not wall time: see LATE_STAMP_NS
         if self._plant_stall_n:
             late += self._plant_stall_n
             self._plant_stall_n = 0

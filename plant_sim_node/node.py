@@ -59,7 +59,7 @@ from gimc_ros.sim.trace import PLANT_COLUMNS, SampleTrace
 
 from .hotpath import LATE_EVERY, PROBES, RING, PlantHotPath
 from .scenario import PlantScenario
-from .startup import PlantStartup
+from .startup import RESEND_NS, PlantStartup
 from .status import PlantStatus
 
 TS_NS = int(round(TS_S * 1e9))
@@ -250,8 +250,9 @@ class PlantSimNode(PlantHotPath, PlantStartup, PlantScenario, PlantStatus, Valid
         """Once per sample (lockstep): publish, wait for the command (or the timeout, counted)."""
         self._publish_python(k, gap)
         timeout_ns = int(self.v["lockstep_timeout_s"] * 1e9)
-        self._await_command(k, time.monotonic_ns() + timeout_ns)
-        if k == 0 and self.v["wait_for_controller"]:
+        hold = k == 0 and self.v["wait_for_controller"]  # sent again until answered, from the first
+        self._await_command(k, time.monotonic_ns() + (min(timeout_ns, RESEND_NS) if hold else timeout_ns))
+        if hold:
             self._hold_sample0(timeout_ns)
         if not self._flags[k % RING] and not self._stop.is_set():
             self.timeouts += 1

@@ -10,6 +10,10 @@ from gimc_ros.sim.realtime import DeadlineSleeper
 
 NS = 1_000_000_000
 CLOCK_ACK_S = 5.0  #: lockstep: how long sample 0 waits for plant_clock's acknowledgements
+#: lockstep: an unanswered sample 0 is sent again this often (a controller not yet active drops
+#: it; the first wait was once the whole lockstep_timeout_s: a demo whose controller came up late
+#: started 2 s late)
+RESEND_NS = 50_000_000
 
 
 class PlantStartup:
@@ -59,7 +63,7 @@ class PlantStartup:
         t_log = time.monotonic()
         while not self._flags[0] and not self._stop.is_set():
             self.pub_gap.publish(self._gap_buf.buf)
-            self._await_command(0, time.monotonic_ns() + min(timeout_ns, 50_000_000))
+            self._await_command(0, time.monotonic_ns() + min(timeout_ns, RESEND_NS))
             if time.monotonic() - t_log > 5.0:
                 self.outbox.post("info", "holding sample 0: waiting for the controller to answer")
                 t_log = time.monotonic()

@@ -66,9 +66,20 @@ def _without(rows, j):
     return [r.split(",")[:j] + r.split(",")[j + 1:] for r in rows]
 
 
+def _story(out) -> str:
+    """A run's evidence for a failure's message (pytest keeps only the last three tmp dirs): the
+    demo's offline comparison, the controller's last diagnostics, both nodes' logs."""
+    m = json.loads((out / "metrics.json").read_text())
+    c = m.get("diagnostics", {}).get("/controller", {})
+    keys = ("received", "evidence_holds", "late_samples", "held_samples", "stale_events", "own_stalls", "missed_samples",
+            "switches", "plant_timing")
+    return (f"\n--- {out.name}: offline {m.get('offline')}; controller {({k: c.get(k) for k in keys})}"
+            + "".join(f"\n--- {out.name}/{f} ---\n" + (out / f).read_text()[-1500:] for f in ("controller.log", "plant_sim.log")))
+
+
 def test_two_lockstep_runs_are_byte_identical(runs):
     (a, out_a), (b, _) = runs
-    assert (a / "trace.csv").read_bytes() == (b / "trace.csv").read_bytes()
+    assert (a / "trace.csv").read_bytes() == (b / "trace.csv").read_bytes(), _story(a) + _story(b)
     for f in ("plant_trace.csv", "controller_trace.csv"):  # the same but for the wall-clock stamps
         ra, rb = _rows(a / f), _rows(b / f)
         assert len(ra) == len(rb) == N + 1, f
@@ -89,7 +100,7 @@ def test_lockstep_service_equals_the_offline_simulator_sample_by_sample(runs):
     tr = simulate(GimcDesign.build(), "GIMC_detector", sc, load_threshold(), latency_s=0.0003, seed=7,
                   wire_float32=True)  # the gap topic's Range.range is a float32
     # the same arithmetic in the same order: equal to the last bit (repr round-trips floats)
-    assert np.array_equal(col["gap_m"], tr.gap_m)
+    assert np.array_equal(col["gap_m"], tr.gap_m), f"first difference at sample {np.argmax(col['gap_m'] != tr.gap_m)}" + _story(out)
     assert np.array_equal(col["command_A"], tr.command_A)
     assert np.array_equal(col["r"], tr.r)
     on_live = np.flatnonzero(np.diff(col["switch_on"]) == 1) + 1

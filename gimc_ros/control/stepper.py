@@ -115,7 +115,7 @@ class GimcStepper:
         self.switch_init = switch_init
         #: the detector is armed only this long after start or reset: the model observer and H
         #: start from the operating point, and start-up transients are not faults
-        self._arm_k = int(round(arm_after_s / self.dt))
+        self.arm_k = int(round(arm_after_s / self.dt))
         self.gap_op_m = p.gap_op_m
         self.current_op_A = p.current_op_A
         self.gap_lo_m, self.gap_hi_m = p.gap_min_m, p.gap_max_m
@@ -278,7 +278,7 @@ class GimcStepper:
             "n": self.n, "Cout": np.ascontiguousarray(self._Cout), "Phi": np.ascontiguousarray(self._Phi),
             "xo_seed": np.ascontiguousarray(self._xo_seed, dtype=float),
             "ints": [self._iy, self._ir, self._iu, so.start, so.stop, sq.start, sq.stop, skoq.stop, self._gate_n,
-                     self._hold_n, self._hold_max_n, self._open_n, self._arm_k],
+                     self._hold_n, self._hold_max_n, self._open_n, self.arm_k],
             "doubles": [self.dt, self.gap_lo_m, self.gap_hi_m, self.gap_op_m, self.current_op_A, self.u_lo, self.u_hi,
                         self._a_e, self._a_s, self._clip_s, self.gate_step_m, self._qd],
             "config": {"threshold": sw.threshold, "energy_threshold": sw.energy_threshold,
@@ -339,7 +339,7 @@ class GimcStepper:
         held = k < self._hold_until_k
         if held:
             self.held_samples += 1
-        armed = k >= self._arm_k
+        armed = k >= self.arm_k
         e, s = self.energy, self.slow  # the energy and the persistent statistic s
         if armed and not gated and not held:
             dfr = f - r

@@ -98,7 +98,8 @@ typedef struct {
   int64_t stale_ns, lost_timeout_ns, received, missed, out_of_order, stale_events, lost_events,
       late_samples, own_stalls, switches, last_switch_stamp_ns, last_stamp, last_rx_mono, stall_n,
       stamp_shift_ns, stamp_base;
-  int stale, lost, commanding, lockstep, node_switch_on, active, stop;
+  int stale, lost, commanding, node_switch_on, active, stop;
+  int lockstep;  /* the plant's timing: 1 lockstep, 0 real time, -1 not known yet (no plant_clock) */
   double reference_m, lost_current_A;
   int64_t ref_stamps[MAX_REFS]; double ref_values[MAX_REFS]; int ref_n, ref_i; int64_t ref_next;
   /* statistics rings (ns) and their read marks */
@@ -358,7 +359,8 @@ static int64_t lateness(gh_t *h, int64_t sns, int64_t t_rx) {
     else if (d <= 0) h->out_of_order++;
   }
   if (sns > last) h->last_stamp = sns;
-  if (!h->lockstep && t_rx - sns > LATE_STAMP_NS) late += (t_rx - sns) / TS_NS;
+  if (t_rx - sns > LATE_STAMP_NS && (h->lockstep == 0 || (h->lockstep < 0 && h->st.k >= h->st.arm_k)))
+    late += (t_rx - sns) / TS_NS;
   if (h->stall_n) { late += h->stall_n; h->stall_n = 0; }
   if (late) h->late_samples++;
   return late;
@@ -372,7 +374,7 @@ static void back(gh_t *h) {
 }
 
 static void watchdog(gh_t *h, int64_t now) {
-  if (h->lost || !h->last_rx_mono || h->lockstep) return;
+  if (h->lost || !h->last_rx_mono || h->lockstep > 0) return;
   int64_t quiet = now - h->last_rx_mono;
   if (!h->stale && quiet > h->stale_ns) {
     h->stale = 1; h->stale_events++;
@@ -493,7 +495,7 @@ gh_t *gh_new(void) {
   pthread_mutexattr_setprotocol(&ma, PTHREAD_PRIO_INHERIT);
   pthread_mutex_init(&h->mu, &ma);
   pthread_cond_init(&h->cv, NULL);
-  h->ref_next = NEVER; h->active = A_K0;
+  h->ref_next = NEVER; h->active = A_K0; h->lockstep = -1;
   return h;
 }
 
