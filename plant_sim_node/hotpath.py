@@ -272,7 +272,9 @@ class PlantHotPath:
         flags = self._flags
         first = not flags[j % RING]
         if self.lockstep:
-            if j != k or not first:
+            if not first:  # a second answer to one sample (sample 0 is sent until answered): ignored
+                return
+            if j != k:
                 b.unmatched += 1  # an answer that came after its timeout: ignored
                 return
             self.sim.command(current, self.lockstep_latency_s)

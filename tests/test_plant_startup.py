@@ -124,6 +124,19 @@ def _last_report(probe) -> dict:
         return lst[-1][1] if lst else {}
 
 
+def _send_until_answered(pub, m, k, answered) -> None:
+    """Sample k (stamped 1000 s + k ms), sent again every 50 ms until answered, as a lockstep
+    plant's sample 0 (a repeated stamp is answered, not stepped twice)."""
+    m.header.stamp.sec, m.header.stamp.nanosec = 1000 + k // 1000, k % 1000 * 1_000_000
+    end = time.monotonic() + 20
+    while k not in answered:
+        pub.publish(m)
+        t_sent = time.monotonic()
+        while k not in answered and time.monotonic() - t_sent < 0.05:
+            time.sleep(0.0002)
+        assert time.monotonic() < end, f"sample {k} not answered in 20 s"
+
+
 @pytest.mark.parametrize("hot_path", ["native", "python"])
 def test_old_stamps_before_the_plant_clock_hold_evidence_only_once_the_detector_is_armed(nodes, probe, hot_path):
     """The controller may step a lockstep run's first samples before its executor has applied
@@ -131,9 +144,10 @@ def test_old_stamps_before_the_plant_clock_hold_evidence_only_once_the_detector_
     then (hold_max_s long) once kept a lockstep run from switching. Here this test is the plant:
     gaps stamped 1000 s after the epoch, each sent until answered, no plant_clock at first. While
     the timing is unknown, late_samples counts only from the armed sample on (arm_after_s, 0.5 s:
-    500); once a lockstep plant_clock is applied, none more. Fails on a controller that counts
-    old stamps as late before it knows the timing (then late_samples = received from the first
-    sample), or after it knows the plant is lockstep."""
+    500), and a pause is a stale peer; once a lockstep plant_clock is applied, neither. Fails on
+    a controller that counts old stamps as late before it knows the timing (then late_samples =
+    received from the first sample) or after it knows the plant is lockstep, and on a watchdog
+    off before the clock (C's unknown timing is -1, not 0) or on in lockstep."""
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState, Range
     from std_msgs.msg import String
@@ -143,49 +157,45 @@ def test_old_stamps_before_the_plant_clock_hold_evidence_only_once_the_detector_
 
     # a test process that stalls under load must not make a lost peer (that re-arms the detector)
     nodes.start("controller", "-p", f"hot_path:={hot_path}", "-p", "diagnostics_period_s:=0.1",
-                "-p", "stale_after_s:=0.5", "-p", "lost_peer_timeout_s:=1.0")
+                "-p", "stale_after_s:=0.1", "-p", "lost_peer_timeout_s:=1.0")
     node, answered = probe.s.node, set()
-    node.create_subscription(JointState, "coil_current", lambda m: answered.add(m.header.stamp.nanosec // 1_000_000)
-                             if m.header.stamp.sec == 1000 else None,
-                             QoSProfile(depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT))
+    node.create_subscription(JointState, "coil_current", lambda m: answered.add(
+        (m.header.stamp.sec - 1000) * 1000 + m.header.stamp.nanosec // 1_000_000) if m.header.stamp.sec >= 1000 else None,
+        QoSProfile(depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT))
     pub = node.create_publisher(Range, "gap", SENSOR_QOS)
     clock_pub = node.create_publisher(String, "plant_clock", STATE_QOS)
     _wait_for(lambda: pub.get_subscription_count() > 1, 30, "the controller's gap subscription", nodes)
     _wait_for(lambda: _last_report(probe).get("lifecycle") == "active", 30, "an active controller", nodes)
     m = Range()
     m.range = X
-    m.header.stamp.sec = 1000
     k, clock_at = 0, None
     while clock_at is None or k < clock_at + 400:
         if clock_at is None and _last_report(probe).get("received", 0) > 550:  # a report from both sides first
+            time.sleep(0.4)  # stale (0.1 s), not lost (1 s)
             clock_at = k
             clock_pub.publish(String(data=PlantClock("lockstep", 1000 * 10**9, 0).encode()))
-        m.header.stamp.nanosec = k * 1_000_000
-        end = time.monotonic() + 20
-        while k not in answered:
-            pub.publish(m)  # sent again until answered, as a lockstep plant's sample 0 (not stepped twice)
-            t_sent = time.monotonic()
-            while k not in answered and time.monotonic() - t_sent < 0.05:
-                time.sleep(0.0002)
-            assert time.monotonic() < end, f"sample {k} not answered in 20 s"
+        _send_until_answered(pub, m, k, answered)
         k += 1
     n = k
+
     def active_reports():
         with probe.lock:
             return [v for _, v in probe.diag["/controller"] if v.get("lifecycle") == "active"]
 
+    # then 0.2 s or more without measurements: stale, were it not lockstep
     _wait_for(lambda: sum(v["received"] >= n for v in active_reports()) >= 2, 10, "two reports of the last sample", nodes)
     reports = active_reports()
     assert all(v["lost_peer_events"] == 0 for v in reports), "a lost peer re-armed the detector: no count to check"
     unknown = [(v["received"], v["late_samples"]) for v in reports if v["plant_timing"] == "unknown"]
-    known = [(v["received"], v["late_samples"]) for v in reports if v["plant_timing"] == "lockstep"]
+    known = [(v["received"], v["late_samples"], v["stale_events"]) for v in reports if v["plant_timing"] == "lockstep"]
     assert any(r < 500 for r, _ in unknown) and any(r > 550 for r, _ in unknown), unknown  # both sides seen
     # a report reads received before late_samples: samples stepped in between count in late only
     # (a few at most; the old rule is off by hundreds)
     assert all(0 <= late - max(0, r - 500) <= 20 for r, late in unknown), unknown
     # the first report of it may come before the loop has applied it (the native loop: at its next sample)
-    assert len(known) >= 2 and known[-1][0] == n and len({late for _, late in known[1:]}) == 1, known
+    assert len(known) >= 2 and known[-1][0] == n and len({c[1:] for c in known[1:]}) == 1, known
     assert 0 < known[-1][1] < n - 500, known  # late samples were counted, and then no more
+    assert known[-1][2] >= 1, known  # the pause before the clock was stale; what came after it not
     assert reports[-1]["evidence_holds"] >= 1, reports[-1]
 
 
