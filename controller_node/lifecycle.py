@@ -36,7 +36,8 @@ class ControllerLifecycle:
         return TransitionCallbackReturn.SUCCESS
 
     def on_activate(self, state: State) -> TransitionCallbackReturn:
-        """Start commanding, from zero states and a re-armed switch."""
+        """Start commanding, from zero states and a re-armed switch (and the plant's clock, if any)."""
+        self._apply_waiting_clock()
         self.stepper.reset()
         self._switch_on = False
         self._last_stamp = 0

@@ -112,7 +112,7 @@ class ControllerNode(ControllerLifecycle, ControllerScenario, ControllerStatus, 
         self.pub_active = self.create_publisher(String, "active_controller", STATE_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", DIAG_QOS)
         self.create_subscription(String, "events", self._on_plant_event, EVENTS_QOS)
-        self.create_subscription(String, "plant_clock", self._on_plant_clock, STATE_QOS)
+        self._clock_sub = self.create_subscription(String, "plant_clock", self._on_plant_clock, STATE_QOS)
         self.create_service(Trigger, "~/reset", self._on_reset)
         self.add_post_set_parameters_callback(self._post_set)
         self.create_timer(v["diagnostics_period_s"], self._publish_diagnostics)

@@ -43,6 +43,17 @@ class ControllerPlantEvents:
             if self.native is not None:
                 self._native_post(("shift", 0, shift))
 
+    def _apply_waiting_clock(self) -> None:
+        """Executor side, on activate, before the loop commands: a plant_clock already in the
+        reader applied now (taken as the executor takes it). Autostart activates before the
+        executor spins: a lockstep run's first ~190 samples once went out without the clock, its
+        reference step that late (hog run 3 on 6d9610d)."""
+        sub = self._clock_sub
+        with sub.handle:
+            taken = sub.handle.take_message(sub.msg_type, sub.raw)
+        if taken is not None:
+            self._on_plant_clock(taken[0])
+
     def _on_plant_event(self, msg: String) -> None:
         """Executor side: an evidence hold of the samples the loop itself made suspect."""
         if '"stall"' in msg.data:  # the plant's own process stalled: the skipped samples, rounded

@@ -109,10 +109,11 @@ def test_lockstep_sample0_waits_for_every_plant_clock_reader_to_acknowledge(node
         reader.wait(10)
 
 
-def _wait_for(pred, timeout, what, nodes):
+def _wait_for(pred, timeout, what, nodes=None):
     end = time.monotonic() + timeout
     while not pred():
-        nodes.alive()
+        if nodes is not None:
+            nodes.alive()
         assert time.monotonic() < end, f"timed out after {timeout} s waiting for {what}"
         time.sleep(0.02)
 
@@ -197,6 +198,48 @@ def test_old_stamps_before_the_plant_clock_hold_evidence_only_once_the_detector_
     assert 0 < known[-1][1] < n - 500, known  # late samples were counted, and then no more
     assert known[-1][2] >= 1, known  # the pause before the clock was stale; what came after it not
     assert reports[-1]["evidence_holds"] >= 1, reports[-1]
+
+
+def test_a_clock_waiting_at_activation_is_applied_before_the_loop_commands(probe, ros_domain, monkeypatch, tmp_path):
+    """Autostart activates the controller before its executor spins (main: configure, activate,
+    then spin); a lockstep plant acknowledged its plant_clock before sample 0, so the clock can be
+    in the controller's reader with no callback run yet. The controller here is a real node in
+    this process, never spun: a latched lockstep clock acknowledged by its reader, then main's
+    configure and activate; the timing and the reference schedule are in force at once. Fails
+    without the take at activation (plant_lockstep None, no schedule): hog run 3 on 6d9610d, a
+    lockstep run's first ~190 samples without the clock, its reference step that late."""
+    import rclpy
+    from conftest import node_env
+    from rclpy.duration import Duration
+    from rclpy.parameter import Parameter
+    from std_msgs.msg import String
+
+    from controller_node.node import ControllerNode
+    from gimc_ros.ros.plant_clock import PlantClock
+    from gimc_ros.ros.qos import STATE_QOS
+
+    case = tmp_path / "step.yaml"
+    case.write_text(CASE.replace("{t_s: 0.4, delay_s: 0.0015}", "{t_s: 0.001, reference_m: 0.001}"))
+    for k, v in node_env(ros_domain).items():
+        if k.startswith("ROS_"):
+            monkeypatch.setenv(k, v)
+    S, clock_pub = 1000 * 10**9, probe.s.node.create_publisher(String, "plant_clock", STATE_QOS)
+    clock_pub.publish(String(data=PlantClock("lockstep", S, 0).encode()))
+    rclpy.init(args=[], domain_id=ros_domain)  # the default context, as the nodes' main uses
+    node = None
+    try:
+        node = ControllerNode(parameter_overrides=[Parameter("scenario_file", value=str(case))])
+        _wait_for(lambda: clock_pub.get_subscription_count() >= 2, 30, "the controller's plant_clock reader")
+        assert clock_pub.wait_for_all_acked(Duration(seconds=10)), "plant_clock not acknowledged"
+        node.trigger_configure()
+        node.trigger_activate()
+        assert node.plant_lockstep is True and node._clock_stamp0_ns == S, node.plant_lockstep
+        assert node._ref_stamps == [(S + 1_000_000, 0.001)], node._ref_stamps
+    finally:
+        if node is not None:
+            node.stop()
+            node.destroy_node()
+        rclpy.try_shutdown()
 
 
 def test_a_late_controller_gets_the_plant_clock_after_the_events_history_forgot_the_start(nodes, probe):
