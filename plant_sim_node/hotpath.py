@@ -85,8 +85,9 @@ class PlantHotPath:
     def _sample_native(self, k: int, gap: float, stall: int = 0) -> bool:
         """Once per sample after a stall (pio_run hands it back): sleep, publish sample k on
         t_k, wait for its command and queue every command taken (one C call), then true_state if
-        due (C). ``stall``: how late the wake-up was, if it was a stall (then the lateness
-        recorded). False if rclpy shut down under the call."""
+        due (C). ``stall``: how late the wake-up was, if it was a stall; the lateness recorded is
+        the longest of the sample's stalls (a host stall on the wake-up after a freeze's skip
+        once hid the freeze). False if rclpy shut down under the call."""
         io, ticks, out, P = self.io, self.ticks, self.io.out, self.period_ns
         while True:
             dl = ticks.deadline_ns(k)
@@ -95,7 +96,7 @@ class PlantHotPath:
             skip = ticks.woke(out.woke_ns)
             if rc != STALLED:
                 break
-            stall = ticks.over_ns
+            stall = max(stall, ticks.over_ns)
             self._stalled(skip)
         if rc < 0:
             return False

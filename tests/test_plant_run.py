@@ -237,3 +237,54 @@ def test_every_sample_of_the_live_loop_is_the_sensor_model(nodes, probe, tmp_pat
         assert np.all((gap_ns >= 0) & (gap_ns < 5_000_000)), f"lateness after the publish: {gap_ns.min()} ns"
     assert np.all(np.isfinite(np.array(pr["command_apply_ns"][:n_k])[own])), "an answer without its apply probe"
 
+
+
+def test_a_stall_on_the_wake_up_after_a_freeze_keeps_the_freeze_as_the_samples_lateness(ros_domain, monkeypatch):
+    """The native loop's stall path, driven deterministically on a real plant node in this
+    process (its loop thread waits for a controller that never comes; the test runs the
+    samples): sample 0 due 0.4 s ago (a freeze: pio_run hands it back stalled), and the wake-up
+    that follows the skip stalled too (20 ms slept before the real C cycle). Both skips are
+    counted and the lateness recorded is the freeze's, with one sample published. Fails when the
+    second stall's lateness replaces the first's (hog run 7 on 65dd8d9: a 0.42 s freeze
+    recorded as 5.01 ms, the host freeze test red)."""
+    import time
+
+    import rclpy
+    from conftest import node_env
+
+    from plant_sim_node.node import PlantSimNode
+
+    for k, v in node_env(ros_domain).items():
+        if k.startswith("ROS_"):
+            monkeypatch.setenv(k, v)
+    rclpy.init(args=[], domain_id=ros_domain)  # the default context, as the nodes' main uses
+    node = None
+    try:
+        node = PlantSimNode()
+        assert node.io is not None, "the native hot path did not load (see the node's warning)"
+        real, calls = node.io.cycle, []
+
+        def stalled_cycle(*a):  # a host stall between the skip and the next wake-up
+            calls.append(a)
+            if len(calls) == 1:
+                time.sleep(0.02)
+            return real(*a)
+
+        monkeypatch.setattr(node.io, "cycle", stalled_cycle)
+        t0 = time.monotonic_ns() - 400_000_000
+        node._wall_minus_mono = time.time_ns() - time.monotonic_ns()
+        node._t0_wall = t0 + node._wall_minus_mono
+        node.ticks.start(t0)
+        node._sync_book()
+        assert node._sample_run(0, node._sample(0))
+        r = node.run
+        # every wake-up but the last stalled (a loaded host may add one), one sample published
+        skips = (node.ticks.skips, len(calls), node.book.published)
+        assert len(calls) >= 2 and skips == (len(calls), len(calls), 1), skips
+        assert r.max_late_ns >= 400_000_000 and r.max_late_k == 0, (r.max_late_ns, r.max_late_k)
+        assert node.ticks.skipped_ns >= 420_000_000, node.ticks.skipped_ns
+    finally:
+        if node is not None:
+            node.stop()
+            node.destroy_node()
+        rclpy.try_shutdown()
