@@ -251,6 +251,7 @@ def test_a_stall_on_the_wake_up_after_a_freeze_keeps_the_freeze_as_the_samples_l
 
     import rclpy
     from conftest import node_env
+    from rclpy.parameter import Parameter
 
     from plant_sim_node.node import PlantSimNode
 
@@ -260,7 +261,10 @@ def test_a_stall_on_the_wake_up_after_a_freeze_keeps_the_freeze_as_the_samples_l
     rclpy.init(args=[], domain_id=ros_domain)  # the default context, as the nodes' main uses
     node = None
     try:
-        node = PlantSimNode()
+        # rt_priority 0: the loop thread would raise this process's DDS threads to SCHED_FIFO for
+        # the rest of the session; wait_for_subscribers 100: it stays parked, whoever joins
+        node = PlantSimNode(parameter_overrides=[Parameter("rt_priority", value=0),
+                                                 Parameter("wait_for_subscribers", value=100)])
         assert node.io is not None, "the native hot path did not load (see the node's warning)"
         real, calls = node.io.cycle, []
 
