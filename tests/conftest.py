@@ -11,6 +11,7 @@ import fcntl
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -37,6 +38,47 @@ def module_ros_domain():
     yield from _reserve_domain()
 
 
+SHM_DIR = Path("/dev/shm")
+SHM_PORT = re.compile(r"(?:sem\.)?fastrtps_port(\d+)(?:_el|_mutex)?")
+
+
+def shm_port_files(domain: int) -> list[Path]:
+    """The Fast DDS shared-memory port files of ``domain`` in /dev/shm (its ports are 7400 + 250 *
+    domain + 0..249): each port's segment, its ``_el`` lock and its ``sem.*_mutex``."""
+    lo = 7400 + 250 * domain
+    return sorted(f for f in SHM_DIR.glob("*fastrtps_port*")
+                  if (m := SHM_PORT.fullmatch(f.name)) and lo <= int(m.group(1)) < lo + 250)
+
+
+def clear_stale_shm_ports(domain: int) -> list[str]:
+    """Remove the shared-memory port files of ``domain`` that dead processes left (the tests'
+    SIGKILLs; Fast DDS removes a port only on a clean exit). The domain is reserved for this test
+    (flock) and none of its processes has started, so no process of this suite owns them (a
+    process outside it on the domain, e.g. ``gimc demo``'s, would lose its ports). A day of clean-clone
+    runs leaves ~380 such files, and a test's node could then open a port that a dead process of
+    an earlier run made: suspected in a restarted controller that received no gap in 30 s, twice
+    (docs/reliability.md, 2026-12-23 evening). Returns the names removed."""
+    removed = []
+    for f in shm_port_files(domain):
+        try:
+            f.unlink()
+            removed.append(f.name)
+        except OSError:  # gone meanwhile, or another user's
+            pass
+    return removed
+
+
+def shm_port_report(domain: int) -> list[str]:
+    """The domain's shared-memory port files with their mtimes, for a failure's message."""
+    out = []
+    for f in shm_port_files(domain):
+        try:
+            out.append(f"{f.name}@{time.strftime('%H:%M:%S', time.localtime(f.stat().st_mtime))}")
+        except OSError:
+            pass
+    return out
+
+
 def _reserve_domain():
     LOCK_DIR.mkdir(exist_ok=True)
     n = len(DOMAINS)
@@ -52,6 +94,7 @@ def _reserve_domain():
             f.close()
             continue
         _used.add(d)
+        clear_stale_shm_ports(d)
         try:
             yield d
         finally:
@@ -161,6 +204,23 @@ def stop_processes(procs) -> list:
             p.wait(timeout=5)
         codes.append(p.returncode)
     return codes
+
+
+@pytest.fixture
+def rclpy_default_context(ros_domain, monkeypatch):
+    """rclpy's default context on the test's domain, in this process, as the nodes' ``main`` makes
+    it (for in-process node tests); the ROS_ variables of :func:`node_env` set; shut down after the
+    test, which destroys its own nodes first. Yields the domain."""
+    import rclpy
+
+    for k, v in node_env(ros_domain).items():
+        if k.startswith("ROS_"):
+            monkeypatch.setenv(k, v)
+    rclpy.init(args=[], domain_id=ros_domain)
+    try:
+        yield ros_domain
+    finally:
+        rclpy.try_shutdown()
 
 
 @pytest.fixture

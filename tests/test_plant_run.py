@@ -239,7 +239,7 @@ def test_every_sample_of_the_live_loop_is_the_sensor_model(nodes, probe, tmp_pat
 
 
 
-def test_a_stall_on_the_wake_up_after_a_freeze_keeps_the_freeze_as_the_samples_lateness(ros_domain, monkeypatch):
+def test_a_stall_on_the_wake_up_after_a_freeze_keeps_the_freeze_as_the_samples_lateness(rclpy_default_context, monkeypatch):
     """The native loop's stall path, driven deterministically on a real plant node in this
     process (its loop thread waits for a controller that never comes; the test runs the
     samples): sample 0 due 0.4 s ago (a freeze: pio_run hands it back stalled), and the wake-up
@@ -249,16 +249,10 @@ def test_a_stall_on_the_wake_up_after_a_freeze_keeps_the_freeze_as_the_samples_l
     recorded as 5.01 ms, the host freeze test red)."""
     import time
 
-    import rclpy
-    from conftest import node_env
     from rclpy.parameter import Parameter
 
     from plant_sim_node.node import PlantSimNode
 
-    for k, v in node_env(ros_domain).items():
-        if k.startswith("ROS_"):
-            monkeypatch.setenv(k, v)
-    rclpy.init(args=[], domain_id=ros_domain)  # the default context, as the nodes' main uses
     node = None
     try:
         # rt_priority 0: the loop thread would raise this process's DDS threads to SCHED_FIFO for
@@ -291,4 +285,3 @@ def test_a_stall_on_the_wake_up_after_a_freeze_keeps_the_freeze_as_the_samples_l
         if node is not None:
             node.stop()
             node.destroy_node()
-        rclpy.try_shutdown()

@@ -200,7 +200,7 @@ def test_old_stamps_before_the_plant_clock_hold_evidence_only_once_the_detector_
     assert reports[-1]["evidence_holds"] >= 1, reports[-1]
 
 
-def test_a_clock_waiting_at_activation_is_applied_before_the_loop_commands(probe, ros_domain, monkeypatch, tmp_path):
+def test_a_clock_waiting_at_activation_is_applied_before_the_loop_commands(probe, rclpy_default_context, tmp_path):
     """Autostart activates the controller before its executor spins (main: configure, activate,
     then spin); a lockstep plant acknowledged its plant_clock before sample 0, so the clock can be
     in the controller's reader with no callback run yet. The controller here is a real node in
@@ -208,8 +208,6 @@ def test_a_clock_waiting_at_activation_is_applied_before_the_loop_commands(probe
     configure and activate; the timing and the reference schedule are in force at once. Fails
     without the take at activation (plant_lockstep None, no schedule): hog run 3 on 6d9610d, a
     lockstep run's first ~190 samples without the clock, its reference step that late."""
-    import rclpy
-    from conftest import node_env
     from rclpy.duration import Duration
     from rclpy.parameter import Parameter
     from std_msgs.msg import String
@@ -220,12 +218,8 @@ def test_a_clock_waiting_at_activation_is_applied_before_the_loop_commands(probe
 
     case = tmp_path / "step.yaml"
     case.write_text(CASE.replace("{t_s: 0.4, delay_s: 0.0015}", "{t_s: 0.001, reference_m: 0.001}"))
-    for k, v in node_env(ros_domain).items():
-        if k.startswith("ROS_"):
-            monkeypatch.setenv(k, v)
     S, clock_pub = 1000 * 10**9, probe.s.node.create_publisher(String, "plant_clock", STATE_QOS)
     clock_pub.publish(String(data=PlantClock("lockstep", S, 0).encode()))
-    rclpy.init(args=[], domain_id=ros_domain)  # the default context, as the nodes' main uses
     node = None
     try:
         node = ControllerNode(parameter_overrides=[Parameter("scenario_file", value=str(case))])
@@ -239,7 +233,6 @@ def test_a_clock_waiting_at_activation_is_applied_before_the_loop_commands(probe
         if node is not None:
             node.stop()
             node.destroy_node()
-        rclpy.try_shutdown()
 
 
 def test_a_late_controller_gets_the_plant_clock_after_the_events_history_forgot_the_start(nodes, probe):

@@ -9,6 +9,7 @@ import signal
 import time
 
 import numpy as np
+from conftest import shm_port_report
 from test_nodes_e2e import X, last_diag
 
 REALTIME = ("-p", "timing:=realtime", "-p", "true_state_every:=5")
@@ -147,6 +148,7 @@ def test_lost_controller_plant_reports_drop_reset_and_new_controller_catches(nod
     n_active = len(_active_names(probe))
     with probe.lock:
         n_diag = len(probe.diag.get("/controller", []))
+    shm_at_restart = shm_port_report(nodes.domain)
     nodes.start("controller")
     t_new = time.monotonic()
 
@@ -167,8 +169,13 @@ def test_lost_controller_plant_reports_drop_reset_and_new_controller_catches(nod
     # plant was reset 4.4 s after the new controller's activation: the applied current stayed at
     # the reset's; the diagnostics now say which side was silent)
     n_answered = answered()
+    # (twice, late in a day of hog series runs, the restarted controller received no gap at all
+    # in 30 s while the plant published: the domain's shared-memory ports are in the message; the
+    # harness now clears dead processes' ports from a test's domain, docs/reliability.md)
     _wait(lambda: answered() > n_answered + 500, 30.0,
-          lambda: "the plant's answered count to grow by 500 after the restart: " + _both_diags(probe))
+          lambda: "the plant's answered count to grow by 500 after the restart: " + _both_diags(probe)
+          + f"; shared-memory ports of domain {nodes.domain} at the restart: {shm_at_restart}, now: "
+          + str(shm_port_report(nodes.domain)))
     answer_s = time.monotonic() - t_new
     time.sleep(1.5)
     resp = probe.s.call(Trigger, "/plant_sim/reset", Trigger.Request(), timeout=10.0)
@@ -541,23 +548,18 @@ def test_a_signal_during_the_imports_is_a_clean_stop(tmp_path):
     assert r.returncode == 0, (r.returncode, r.stdout, r.stderr[-500:])
 
 
-def test_stop_event_set_after_teardown_does_not_raise(ros_domain, monkeypatch):
+def test_stop_event_set_after_teardown_does_not_raise(rclpy_default_context):
     """The deterministic half of the test above: after ``spin_until_shutdown`` has torn the node
     down, ``StopEvent.set`` (what the signal handler calls) must not wake the destroyed guard
     condition (it raised InvalidHandle inside the handler: exit 1 in the middle of --stats-out)."""
     import gc
 
     import rclpy
-    from conftest import node_env
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
 
     from gimc_ros.ros.process import StopEvent, spin_until_shutdown
 
-    for k, v in node_env(ros_domain).items():
-        if k.startswith("ROS_"):
-            monkeypatch.setenv(k, v)
-    rclpy.init(args=[], domain_id=ros_domain)  # the default context, as the nodes' main uses
     try:
         node = Node("stop_event_probe")
         stop = StopEvent()
@@ -566,6 +568,5 @@ def test_stop_event_set_after_teardown_does_not_raise(ros_domain, monkeypatch):
         assert stop.is_set() and not rclpy.ok()
         stop.set()  # a second signal after the teardown
     finally:
-        rclpy.try_shutdown()
         gc.unfreeze()  # spin_until_shutdown froze and disabled the collector for a node's loop
         gc.enable()
