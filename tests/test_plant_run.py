@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import ctypes
 import random
+import time
 
 import numpy as np
 import pytest
@@ -191,8 +192,12 @@ def test_every_sample_of_the_live_loop_is_the_sensor_model(nodes, probe, tmp_pat
     probe.wait_sim(2.0, timeout=60, procs=nodes)
     t_set = probe.t_sim
     ok, why = probe.s.set_param("/plant_sim", "sensor_bias_m", b2)
+    # the plant's schedule at the reply, from the wall clock: sample k is due at stamp0 + k ms
+    # (later after stall skips), so no sample past this one had begun. Not the probe's t_sim,
+    # which comes from received stamps: beside a CPU hog it lagged 0.59 s behind once (hog run 3
+    # on 785492c: set at t_sim 2.012-2.022 s, the plant's log and trace both at sample 2609)
+    k_done = (time.time_ns() - probe.stamp0) / 1e6
     assert ok, why
-    t_done = probe.t_sim
     probe.wait_sim(3.0, timeout=60, procs=nodes)
     with probe.lock:
         _, d = probe.diag["/plant_sim"][-1]
@@ -215,11 +220,12 @@ def test_every_sample_of_the_live_loop_is_the_sensor_model(nodes, probe, tmp_pat
     assert np.all(m1[1000:k2]) and np.all(m2[k2:]), f"the scenario's bias from 1000, the set one from {k2}: not so"
     assert not np.all(m0[1000:k2]), "the scenario's event never took effect"
     # the set reaches the loop at its next sample, not at the C loop's next hand-back for another
-    # reason. t_sim is the probe's, from true_state's stamps: it lags a little, and a stall skip
-    # moves the stamps on by the skipped slots, not the samples (1719 against t_sim 2.046 s once)
+    # reason. t_set is the probe's t_sim, from true_state's stamps: it lags, so the lower bound is
+    # loose; a stall skip moves the stamps on by the skipped slots, not the samples (1719 against
+    # t_sim 2.046 s once)
     skipped = json.loads(stats.read_text())["stall_skipped_samples"]
-    assert t_set * 1000 - 50 - skipped <= k2 <= t_done * 1000 + 200, \
-        f"set at t_sim {t_set:.3f}-{t_done:.3f} s, effective at sample {k2} ({skipped} slots skipped)"
+    assert t_set * 1000 - 50 - skipped <= k2 <= k_done + 200, \
+        f"set from t_sim {t_set:.3f} s, replied by sample {k_done:.0f} (wall clock), effective at sample {k2} ({skipped} slots skipped)"
     pr = json.loads(stats.read_text())
     n_k = len(k)
     slot, late = np.array(pr["slot"][:n_k]), np.array(pr["tick_lateness_ns"][:n_k])
@@ -247,8 +253,6 @@ def test_a_stall_on_the_wake_up_after_a_freeze_keeps_the_freeze_as_the_samples_l
     counted and the lateness recorded is the freeze's, with one sample published. Fails when the
     second stall's lateness replaces the first's (hog run 7 on 65dd8d9: a 0.42 s freeze
     recorded as 5.01 ms, the host freeze test red)."""
-    import time
-
     from rclpy.parameter import Parameter
 
     from plant_sim_node.node import PlantSimNode
