@@ -172,8 +172,8 @@ def _noise(seed: int, n: int) -> np.ndarray:
 
 @pytest.mark.parametrize("hot_path", ["native", "python"])
 def test_every_sample_of_the_live_loop_is_the_sensor_model(nodes, probe, tmp_path, hot_path):
-    """The real plant (seed 7, ``--duration 4``) and controller, real time: the plant's own trace
-    has samples 0 ... 3999, none missing or repeated, and every measured gap is exactly the
+    """The real plant (seed 7, ``--duration 5``) and controller, real time: the plant's own trace
+    has samples 0 ... 4999, none missing or repeated, and every measured gap is exactly the
     seeded sensor model of that sample's true gap, y_k = clamp(x_k + bias + std n_k), bit for
     bit, with the bias a scenario file sets at sample 1000 exactly and the one set through the
     parameter service while the loop runs from one sample k2 on (its next). On the native path
@@ -182,32 +182,45 @@ def test_every_sample_of_the_live_loop_is_the_sensor_model(nodes, probe, tmp_pat
     -> taken is exactly its publish's lateness."""
     import json
 
-    seed, b1, b2 = 7, 2e-5, 5e-5
+    seed, b1, b2, n_run = 7, 2e-5, 5e-5, 5000
     out, stats, case = tmp_path / "plant_trace.csv", tmp_path / "plant.json", tmp_path / "case.yaml"
-    case.write_text(f"version: 1\nname: live\nduration_s: 4.0\nevents:\n  - {{t_s: 1.0, sensor_bias_m: {b1}}}\n")
+    case.write_text(f"version: 1\nname: live\nduration_s: {n_run / 1000}\nevents:\n  - {{t_s: 1.0, sensor_bias_m: {b1}}}\n")
     rt = ("-p", f"hot_path:={hot_path}")
     plant = nodes.start("plant", "-p", "timing:=realtime", "-p", f"seed:={seed}", "-p", f"scenario_file:={case}", *rt,
-                        node_args=("--trace-out", str(out), "--stats-out", str(stats), "--duration", "4"))
+                        node_args=("--trace-out", str(out), "--stats-out", str(stats), "--duration", str(n_run / 1000)))
     nodes.start("controller", *rt)
-    probe.wait_sim(2.0, timeout=60, procs=nodes)
-    t_set = probe.t_sim
+    probe.wait_sim(0.5, timeout=60, procs=nodes)
+    # the plant's schedule from the wall clock: sample k is due at sample 0's stamp + k ms (later
+    # after stall skips), so at wall-clock sample k no later sample had begun. Not the probe's
+    # t_sim, from received stamps: beside a CPU hog it lagged 0.59 s once (hog run 3 on 785492c)
+    # and over 1.2 s once (hog run 3 on 78bdfe6: the probe waiting for t_sim 3.0 after the set
+    # saw the plant finish its 4 s first)
+
+    def wall_k() -> float:
+        return (time.time_ns() - probe.stamp0) / 1e6
+
+    while wall_k() < 1500:
+        nodes.alive()
+        time.sleep(0.01)
+    k_sent = wall_k()
     ok, why = probe.s.set_param("/plant_sim", "sensor_bias_m", b2)
-    # the plant's schedule at the reply, from the wall clock: sample k is due at stamp0 + k ms
-    # (later after stall skips), so no sample past this one had begun. Not the probe's t_sim,
-    # which comes from received stamps: beside a CPU hog it lagged 0.59 s behind once (hog run 3
-    # on 785492c: set at t_sim 2.012-2.022 s, the plant's log and trace both at sample 2609)
-    k_done = (time.time_ns() - probe.stamp0) / 1e6
+    k_done = wall_k()  # the reply: the change was queued by now
     assert ok, why
-    probe.wait_sim(3.0, timeout=60, procs=nodes)
-    with probe.lock:
-        _, d = probe.diag["/plant_sim"][-1]
+    assert plant.wait(timeout=60) == 0  # --duration: it stops itself, and writes the trace
+    end = time.monotonic() + 10.0  # the probe may lag: its copy of a status from the run's second half
+    while True:
+        with probe.lock:
+            d = ([{}] + [v for _, v in probe.diag.get("/plant_sim", [])])[-1]
+        if int(d.get("published", 0)) > n_run // 2 or time.monotonic() > end:
+            break
+        time.sleep(0.05)
+    assert int(d.get("published", 0)) > n_run // 2, f"no status of the plant from past sample {n_run // 2}: {d}"
     assert d["hot_path"] == hot_path, d
     if hot_path == "native":
         assert 0 < d["loop_handbacks"] < d["published"] / 2, f"{d['loop_handbacks']} pio_run calls for {d['published']} samples"
-    assert plant.wait(timeout=60) == 0  # --duration: it stops itself, and writes the trace
     t = trace.read(out)
     k, x, y = t["k"], t["gap_m"], t["y_m"]
-    assert np.array_equal(k, np.arange(4000)), f"{len(k)} rows, not samples 0 ... 3999 once each"
+    assert np.array_equal(k, np.arange(n_run)), f"{len(k)} rows, not samples 0 ... {n_run - 1} once each"
     n = _noise(seed, len(k))
     lo, hi = NOMINAL.gap_min_m, NOMINAL.gap_max_m
 
@@ -216,16 +229,16 @@ def test_every_sample_of_the_live_loop_is_the_sensor_model(nodes, probe, tmp_pat
 
     m0, m1, m2 = (y == model(b) for b in (0.0, b1, b2))
     assert np.all(m0[:1000]) and not np.any(m1[:1000] & ~m0[:1000]), "before sample 1000: not the unbiased sensor"
+    assert k_done < n_run - 200, f"the set's reply came at wall-clock sample {k_done:.0f}, too late to check in this run"
     k2 = 1000 + int(np.argmax(m2[1000:] & ~m1[1000:]))
     assert np.all(m1[1000:k2]) and np.all(m2[k2:]), f"the scenario's bias from 1000, the set one from {k2}: not so"
     assert not np.all(m0[1000:k2]), "the scenario's event never took effect"
     # the set reaches the loop at its next sample, not at the C loop's next hand-back for another
-    # reason. t_set is the probe's t_sim, from true_state's stamps: it lags, so the lower bound is
-    # loose; a stall skip moves the stamps on by the skipped slots, not the samples (1719 against
-    # t_sim 2.046 s once)
+    # reason: after the request left (a stall skip holds the samples back from the wall clock by
+    # the skipped slots), by the reply's sample + 200
     skipped = json.loads(stats.read_text())["stall_skipped_samples"]
-    assert t_set * 1000 - 50 - skipped <= k2 <= k_done + 200, \
-        f"set from t_sim {t_set:.3f} s, replied by sample {k_done:.0f} (wall clock), effective at sample {k2} ({skipped} slots skipped)"
+    assert k_sent - skipped - 5 <= k2 <= k_done + 200, \
+        f"set at wall-clock sample {k_sent:.0f}, replied by {k_done:.0f}, effective at sample {k2} ({skipped} slots skipped)"
     pr = json.loads(stats.read_text())
     n_k = len(k)
     slot, late = np.array(pr["slot"][:n_k]), np.array(pr["tick_lateness_ns"][:n_k])
