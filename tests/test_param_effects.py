@@ -671,6 +671,16 @@ def switch_values(w, n_min: int = 50):
     return s > 0
 
 
+def assert_switch(rig, k0: int, k1: int, on: bool, why: str = "") -> None:
+    """switch_state ``on`` at every sample received in [k0, k1); else the samples that are not,
+    and both nodes' logs (a red in a full run, 2026-12-23, left no more than the assertion)."""
+    w = rig.window(k0, k1, key="sw", need=50)
+    got = np.isfinite(w["sw"])
+    wrong = np.flatnonzero(got)[switch_values(w) != on] + k0
+    assert len(wrong) == 0, (f"switch_state {'off' if on else 'on'} at {len(wrong)} of {got.sum()} samples of "
+                             f"[{k0}, {k1}), from {wrong[:8]} {why}\n{rig.logs()}")
+
+
 ARM = 500  #: the detector is armed 0.5 s after a reset (start-up transients are not faults)
 MARGIN = 10  #: samples: the residual and switch_state are indexed by the sample of the command
 
@@ -686,10 +696,10 @@ def test_a_tiny_threshold_switches_the_nominal_loop(rig):
     n0 = rig.n_diag("/controller")
     k = rig.set_ctl("threshold", 1e-9)
     k_on = max(k, k0 + ARM) + MARGIN
-    assert switch_values(rig.window(k_on, k_on + 500, key="sw", need=50)).all()
+    assert_switch(rig, k_on, k_on + 500, on=True, why=f"(reset in effect by sample {k0}, J_th by {k})")
     rig.wait_for(lambda: rig.last_active() == "K", "active_controller K")
     d = rig.diag_after("/controller", n0, "switch_on", lambda d: d["switch_on"] is True and d["threshold"] == 1e-9)
-    assert d["last_cause"] == "residual"
+    assert d["last_cause"] == "residual", d
 
 
 @effect(("/controller", "mode"))
@@ -703,14 +713,14 @@ def test_mode_k0_never_switches_and_mode_k_always_applies_q(rig):
     rig.set("/controller", "mode", "k0")
     k = rig.set_ctl("threshold", 1e-9)
     k1 = max(k, k0 + ARM)
-    assert not switch_values(rig.window(k1, k1 + 900, key="sw", need=50)).any()
+    assert_switch(rig, k1, k1 + 900, on=False)
     n0 = rig.n_diag("/controller")
     d = rig.diag_after("/controller", n0, "q_gain", lambda d: d["mode"] == "k0" and d["threshold"] == 1e-9)
     assert d["q_gain"] == 0.0 and d["switch_on"] is False and d["active_controller"] == "K0", d
     rig.set("/controller", "threshold", 1e-2)
     n0 = rig.n_diag("/controller")
     k = rig.set_ctl("mode", "k")
-    assert switch_values(rig.window(k + MARGIN, k + 700, key="sw", need=50)).all()
+    assert_switch(rig, k + MARGIN, k + 700, on=True)
     rig.wait_for(lambda: rig.last_active() == "K", "active_controller K")
     d = rig.diag_after("/controller", n0, "q_gain", lambda d: d["mode"] == "k")
     assert d["q_gain"] == 1.0 and d["switch_on"] is True and d["active_controller"] == "K", d
@@ -751,7 +761,7 @@ def test_rules_latched_evidence_and_memoryless(rig):
     rig.wait_k(max(k, k0 + ARM) + 700)  # on for longer than evidence needs to have seen the alarm
     rig.wait_for(lambda: rig.last_active() == "K", "latched: active_controller K")
     k = rig.set_ctl("threshold", jth)
-    assert switch_values(rig.window(k, k + 1200, key="sw", need=50)).all(), "latched switched off without a reset"
+    assert_switch(rig, k, k + 1200, on=True, why="latched switched off without a reset")
     assert rig.last_active() == "K"
     # evidence (re-armed by the change: off), on at the alarm, the residual seen above J_th / 2
     # for settle_s = 0.5 s
@@ -786,13 +796,13 @@ def test_detector_residual_ignores_the_energy_and_combined_uses_it(rig):
     rig.set("/controller", "detector", "residual")
     n0 = rig.n_diag("/controller")
     k = max(rig.set_plant("noise_std_m", 20e-6), k0 + ARM)
-    assert not switch_values(rig.window(k, k + 700, key="sw", need=50)).any()
+    assert_switch(rig, k, k + 700, on=False)
     d = rig.diag_after("/controller", n0, "energy", lambda d: d["detector"] == "residual"
                        and d["energy"] > e_th, timeout=30)
     assert d["switch_on"] is False
     n0 = rig.n_diag("/controller")
     k = rig.set_ctl("detector", "combined")
-    assert switch_values(rig.window(k + MARGIN, k + 500, key="sw", need=50)).all()
+    assert_switch(rig, k + MARGIN, k + 500, on=True)
     d = rig.diag_after("/controller", n0, "switch_on", lambda d: d["switch_on"] is True and d["detector"] == "combined")
     assert d["last_cause"] == "energy"
 
