@@ -22,7 +22,7 @@ def wait_for(pred, timeout, what):
 
 
 def wait_levitated(probe, nodes, window_s=0.5, timeout=20.0):
-    """Precondition of the kill tests: the loop runs normally, i.e. the last ``window_s`` of the
+    """Precondition of the kill and stall tests: the loop runs normally, i.e. the last ``window_s`` of the
     ball's gap within 0.5 mm of X and no contact in it. Waited for, not asserted at a fixed time: a stall of this
     shared VM right after start can throw the ball off by ~0.5 mm (seen in CI), and what these
     tests measure starts only after the loop is running. Returns the simulation time of the check:

@@ -1,8 +1,8 @@
 """Host stalls with the real processes: both nodes frozen is not a lost peer, a plant paused for a
 third of a second is ridden through, late commands are announced and hold the detector.
 
-Real time (the subject is the wall clock: detection and recovery times), LOCALHOST discovery,
-one ROS_DOMAIN_ID per test (conftest)."""
+Real time (the subject is the wall clock: detection and recovery times) but for the late-command
+hold, which runs lockstep; LOCALHOST discovery, one ROS_DOMAIN_ID per test (conftest)."""
 from __future__ import annotations
 
 import os

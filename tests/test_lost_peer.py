@@ -7,6 +7,7 @@ one ROS_DOMAIN_ID per test (conftest)."""
 from __future__ import annotations
 
 import os
+import re
 import signal
 import time
 
@@ -24,10 +25,13 @@ def test_lost_plant_safe_state_then_reinitialised_on_return(nodes, probe):
     n_kill = len(active_names(probe))
     with probe.lock:
         n_diag = len(probe.diag.get("/controller", []))
-    # the clocks read before the kill: a preemption between the kill and the reading (beside a CPU
-    # hog) then only lengthens detect_s and notice_s, which the lower bound below allows
-    t_kill, t_kill_wall = time.monotonic(), time.time()
+    # the clocks read on both sides of the kill: beside a CPU hog this thread can wait long for its
+    # turn (once, read before the kill: the stale notice 1.75 s after the reading, though the
+    # controller's log put it 10 ms after its last gap), so each bound takes the side that can
+    # only loosen it
+    t_before, t_before_wall = time.monotonic(), time.time()
     os.killpg(plant.pid, signal.SIGKILL)
+    t_kill, t_kill_wall = time.monotonic(), time.time()
 
     def stale_report():
         """The stamp of the first report of the last stale episode (stale reports with no
@@ -42,30 +46,38 @@ def test_lost_plant_safe_state_then_reinitialised_on_return(nodes, probe):
     # the controller's own time of notice: the stamp of the status it publishes at once
     wait_for(stale_report, 5.0, "the controller's stale report on /diagnostics")
     wait_for(lambda: "SAFE" in active_names(probe)[n_kill:], 5.0, "the controller's SAFE state")
-    detect_s = time.monotonic() - t_kill
+    t_seen = time.monotonic()
+    detect_s, detect_lo_s = t_seen - t_kill, t_seen - t_before
     first = stale_report()  # the episode that SAFE ended, now that it has
     assert first is not None, "the stale report went away before SAFE"
-    notice_s = first - t_kill_wall
+    notice_s, notice_lo_s = first - t_kill_wall, first - t_before_wall
     # the order is the invariant: noticed (stale) no later than the safe state, and both within
-    # a bound: not before lost_peer_timeout_s (0.5 s). Alone this run noticed in 20-35 ms and was
-    # SAFE at 250-260 ms with the old 0.25 s timeout; inside a full CI run both came at ~1.07 s
-    # twice (a command published into the killed plant's shared-memory port is suspected to block
-    # the loop for Fast DDS's 1 s port health check: an open finding, see docs/reliability.md; the
-    # watchdog now reads a loop held that long as its own stall and gives the timeout again), so
-    # the figures are reported, not asserted
+    # bounds. Alone this run noticed in 20-35 ms and was SAFE at 250-260 ms with the old 0.25 s
+    # timeout; inside a full CI run both came at ~1.07 s twice (a command published into the
+    # killed plant's shared-memory port is suspected to block the loop for Fast DDS's 1 s port
+    # health check: an open finding, see docs/reliability.md; the watchdog now reads a loop held
+    # that long as its own stall and gives the timeout again), so the upper bound is loose
     with probe.lock:
         seen = [(round(st - t_kill_wall, 3), v.get("stale"), v.get("lost_peer")) for st, v in probe.diag.get("/controller", [])[n_diag:]]
-    # noticed no earlier than a stall the kill could have begun in (lost_peer_timeout_s 0.5 s: a
-    # longer one would have been a lost peer before the kill), no later than the safe state. SAFE
-    # comes 0.5 s after the last gap received, and that gap is at most 25 ms older than the stale
-    # notice (stale_after_s 10 ms + the watchdog's wake-ups, at most 15 ms apart or counted as its
-    # own stall) or the kill, whichever came first: a stall of the gaps just before the kill brings
-    # SAFE forward with it (hog run 3 on 78bdfe6: stale noticed 2 ms before the kill, SAFE at
-    # 0.484 s); 10 ms more for the stamps
-    floor_s = 0.5 - 0.025 - 0.01 + min(notice_s, 0.0)
-    assert -0.5 < notice_s <= detect_s + 0.05 and floor_s <= detect_s < 2.5, (notice_s, detect_s, floor_s, seen)
+    # the timeout itself, exactly: the watchdog's own measure of the silence when it went SAFE
+    # (its log line), at least lost_peer_timeout_s (0.5 s)
+    quiet_ms = wait_for(lambda: [float(q) for q in re.findall(r"no measurement for ([0-9.]+) ms: lost peer",
+                                                               nodes.log("controller"))], 5.0,
+                        "the controller's lost-peer log line")
+    assert len(quiet_ms) == 1 and 500.0 <= quiet_ms[0] < 2500.0, quiet_ms
+    # against the kill: noticed no earlier than a stall the kill could have begun in (a longer one
+    # would have been a lost peer before the kill), no later than the safe state. SAFE comes 0.5 s
+    # after the last gap received; that gap is at most 25 ms older than the watchdog's stale
+    # notice (stale_after_s 10 ms + its wake-ups, at most 15 ms apart or counted as its own
+    # stall) or than the kill, whichever came first. So a stall of the gaps just before the kill
+    # brings SAFE forward with it (hog run 3 on 78bdfe6: stale noticed 2 ms before the kill, SAFE
+    # at 0.484 s). notice_s is the status's stamp, taken by the executor after the notice (normal
+    # priority: it can lag beside a CPU hog), so 50 ms more
+    floor_s = 0.5 - 0.025 - 0.05 + min(notice_s, 0.0)
+    assert -0.5 < notice_lo_s and notice_s <= detect_s + 0.05, (notice_lo_s, notice_s, detect_s, seen)
+    assert floor_s <= detect_lo_s and detect_s < 2.5, (floor_s, detect_lo_s, detect_s, t_kill - t_before, seen)
     wait_for(lambda: last_diag(probe, "/controller", "lost_peer")[1]["lost_peer"] in (True, "True"), 5.0,
-          "lost_peer on /diagnostics")
+             "lost_peer on /diagnostics")
     plant.wait(5)
     nodes.forget(plant)
     # a new plant: the controller re-initialises its states and levitates the ball again
@@ -93,7 +105,8 @@ def test_lost_plant_safe_state_then_reinitialised_on_return(nodes, probe):
     _, d = last_diag(probe, "/controller", "stale_events")
     assert d["stale_events"] >= 1 and d["lost_peer_events"] >= 1
     print(f"lost plant: noticed (stale, ERROR) {notice_s * 1e3:.1f} ms after the kill (the "
-          f"controller's stamp), SAFE seen at the probe after {detect_s * 1e3:.1f} ms")
+          f"controller's stamp), SAFE seen at the probe after {detect_s * 1e3:.1f} ms, the kill "
+          f"call {(t_kill - t_before) * 1e3:.1f} ms, the watchdog's silence at SAFE {quiet_ms[0]:.1f} ms")
 
 
 def test_lost_controller_plant_reports_drop_reset_and_new_controller_catches(nodes, probe):
@@ -137,7 +150,7 @@ def test_lost_controller_plant_reports_drop_reset_and_new_controller_catches(nod
     # in 30 s while the plant published: the domain's shared-memory ports are in the message; the
     # harness now clears dead processes' ports from a test's domain, docs/reliability.md)
     wait_for(lambda: answered() > n_answered + 500, 30.0,
-          lambda: "the plant's answered count to grow by 500 after the restart: " + both_diags(probe)
+             lambda: "the plant's answered count to grow by 500 after the restart: " + both_diags(probe)
           + f"; shared-memory ports of domain {nodes.domain} at the restart: {shm_at_restart}, now: "
           + str(shm_port_report(nodes.domain)))
     answer_s = time.monotonic() - t_new

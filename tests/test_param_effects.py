@@ -678,7 +678,7 @@ def assert_switch(rig, k0: int, k1: int, on: bool, why: str = "") -> None:
     got = np.isfinite(w["sw"])
     wrong = np.flatnonzero(got)[switch_values(w) != on] + k0
     assert len(wrong) == 0, (f"switch_state {'off' if on else 'on'} at {len(wrong)} of {got.sum()} samples of "
-                             f"[{k0}, {k1}), from {wrong[:8]} {why}\n{rig.logs()}")
+                             f"[{k0}, {k0 + len(got)}), from {wrong[:8]} {why}\n{rig.logs()}")
 
 
 ARM = 500  #: the detector is armed 0.5 s after a reset (start-up transients are not faults)

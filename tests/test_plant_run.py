@@ -235,7 +235,8 @@ def test_every_sample_of_the_live_loop_is_the_sensor_model(nodes, probe, tmp_pat
     assert not np.all(m0[1000:k2]), "the scenario's event never took effect"
     # the set reaches the loop at its next sample, not at the C loop's next hand-back for another
     # reason: after the request left (a stall skip holds the samples back from the wall clock by
-    # the skipped slots), by the reply's sample + 200
+    # the skipped slots; a sample up to STALL_NS, 5 ms, late is not skipped: the - 5), by the
+    # reply's sample + 200
     skipped = json.loads(stats.read_text())["stall_skipped_samples"]
     assert k_sent - skipped - 5 <= k2 <= k_done + 200, \
         f"set at wall-clock sample {k_sent:.0f}, replied by {k_done:.0f}, effective at sample {k2} ({skipped} slots skipped)"

@@ -1,8 +1,9 @@
 """Reliability with the real processes: bad gaps, an overload of both cores, signals at start-up
 and shutdown. The lost peers are in test_lost_peer.py, the host stalls in test_host_stalls.py.
 
-Real time (the subject is the wall clock: detection and recovery times), LOCALHOST discovery,
-one ROS_DOMAIN_ID per test (conftest)."""
+The node processes over real DDS (for the bad gaps only the controller: the test publishes
+them), a node's executable stopped while it imports, and the stop event of a node in this
+process; LOCALHOST discovery, one ROS_DOMAIN_ID per test (conftest)."""
 from __future__ import annotations
 
 import os
@@ -60,7 +61,7 @@ def test_bad_measurements_are_held_counted_and_reported(nodes, probe):
     warn = DiagnosticStatus.WARN
     warn = int.from_bytes(warn, "little") if isinstance(warn, bytes) else warn
     wait_for(lambda: any(lv == warn and "bad measurements" in msg for lv, msg in levels), 10,
-          f"a WARN about bad measurements on /diagnostics (got {levels[-3:]})")
+             f"a WARN about bad measurements on /diagnostics (got {levels[-3:]})")
     assert all(np.isfinite(list(cmds.values())))
     nodes.alive()
 
