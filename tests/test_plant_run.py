@@ -20,6 +20,7 @@ import time
 
 import numpy as np
 import pytest
+from liveloop import wait_for
 
 from gimc_ros.control.plant import NOMINAL
 from gimc_ros.ros import plant_native as pn
@@ -207,14 +208,13 @@ def test_every_sample_of_the_live_loop_is_the_sensor_model(nodes, probe, tmp_pat
     k_done = wall_k()  # the reply: the change was queued by now
     assert ok, why
     assert plant.wait(timeout=60) == 0  # --duration: it stops itself, and writes the trace
-    end = time.monotonic() + 10.0  # the probe may lag: its copy of a status from the run's second half
-    while True:
+
+    def late_status():  # the probe may lag: its copy of a status from the run's second half
         with probe.lock:
             d = ([{}] + [v for _, v in probe.diag.get("/plant_sim", [])])[-1]
-        if int(d.get("published", 0)) > n_run // 2 or time.monotonic() > end:
-            break
-        time.sleep(0.05)
-    assert int(d.get("published", 0)) > n_run // 2, f"no status of the plant from past sample {n_run // 2}: {d}"
+        return d if int(d.get("published", 0)) > n_run // 2 else None
+
+    d = wait_for(late_status, 10.0, f"a status of the plant from past sample {n_run // 2}")
     assert d["hot_path"] == hot_path, d
     if hot_path == "native":
         assert 0 < d["loop_handbacks"] < d["published"] / 2, f"{d['loop_handbacks']} pio_run calls for {d['published']} samples"
