@@ -1,12 +1,57 @@
-"""What the live-loop tests of the real processes share: waiting for a condition, the ball
-levitated (the kill and stall tests' precondition), contacts and active controllers seen by the
-probe, both nodes' diagnostics for a failure's message."""
+"""What the live-loop tests of the real processes share: the lockstep and real-time node
+arguments, starting the pair, waiting for a condition, the ball levitated (asserted, or waited
+for as the kill and stall tests' precondition), the plant's fault time, contacts and active
+controllers seen by the probe, the nodes' diagnostics."""
 from __future__ import annotations
 
 import time
 
 import numpy as np
-from test_nodes_e2e import X
+
+X = 5e-3
+#: lockstep runs as fast as the round trip: the plant also waits for the probe (a second gap
+#: subscriber), so the probe is matched before sample 0 and sees the whole run
+LOCKSTEP = ("-p", "timing:=lockstep", "-p", "true_state_every:=5", "-p", "wait_for_subscribers:=2")
+
+
+def start_pair(nodes, plant_args=LOCKSTEP, ctl_args=(), executor="single"):
+    nodes.start("plant", *plant_args, executor=executor)
+    nodes.start("controller", *ctl_args, executor=executor)
+
+
+def assert_levitated(probe, t_from=0.0, min_samples=100):
+    g = probe.gaps(t_from)
+    assert len(g) > min_samples, f"only {len(g)} true_state samples"
+    dev = np.max(np.abs(g[:, 1] - X))
+    assert dev < 0.5e-3, f"gap left 5 mm +- 0.5 mm: max deviation {dev * 1e3:.3f} mm"
+    assert not probe.contacts(), f"contact events: {probe.contacts()}"
+    return dev
+
+
+def last_diag(probe, node, key=None, timeout=5.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        with probe.lock:
+            lst = list(probe.diag.get(node, []))
+        if lst and (key is None or key in lst[-1][1]):
+            return lst[-1]
+        time.sleep(0.05)
+    raise AssertionError(f"no /diagnostics from {node} within {timeout} s (have {list(probe.diag)})")
+
+
+def fault_time(probe, name, timeout=20.0):
+    """Simulation time at which the plant applied the change (its 'param' event). In lockstep
+    the simulation runs faster than the wall clock, so this is later than the request by a
+    load-dependent amount: everything after it is measured from this time."""
+    end = time.monotonic() + timeout
+    while True:
+        with probe.lock:
+            ev = [e for e in probe.events if e.get("kind") == "param" and e.get("name") == name]
+        if ev:
+            return ev[-1]["t_s"]
+        assert time.monotonic() < end, f"no 'param' event for {name}: {probe.events}"
+        time.sleep(0.02)
+
 
 REALTIME = ("-p", "timing:=realtime", "-p", "true_state_every:=5")
 

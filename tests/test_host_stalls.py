@@ -10,8 +10,7 @@ import signal
 import time
 
 import numpy as np
-from liveloop import REALTIME, active_names, contacts_since, wait_for, wait_levitated
-from test_nodes_e2e import X, last_diag
+from liveloop import REALTIME, X, active_names, contacts_since, last_diag, wait_for, wait_levitated
 
 
 def test_host_freeze_of_both_nodes_is_not_a_lost_peer(nodes, probe):

@@ -151,4 +151,9 @@ def test_units_a_person_can_read(kind):
                 n = node.end_lineno - start + 1
                 if n > MAX_FUNCTION_LINES and not _long_ok(lines, start):
                     bad.append(f"{name}.{node.name}: {n} lines (line {node.lineno})")
+    if kind == "module":  # the tests are modules a person reads too (their scenario tests may be long)
+        for path in sorted((ROOT / "tests").glob("*.py")):
+            n = len(path.read_text().splitlines())
+            if n > MAX_MODULE_LINES:
+                bad.append(f"tests/{path.name}: {n} lines")
     assert not bad, "\n".join(bad)

@@ -13,8 +13,7 @@ import time
 
 import numpy as np
 from conftest import shm_port_report
-from liveloop import REALTIME, active_names, both_diags, contacts_since, wait_for, wait_levitated
-from test_nodes_e2e import X, last_diag
+from liveloop import REALTIME, X, active_names, both_diags, contacts_since, last_diag, wait_for, wait_levitated
 
 
 def test_lost_plant_safe_state_then_reinitialised_on_return(nodes, probe):

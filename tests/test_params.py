@@ -1,7 +1,7 @@
 """Parameter ranges pinned by an independent table (written from the paper, the README and the
 physics, not from gimc_ros.ros.specs), boundary values both sides, and descriptors that say
 exactly what the validators accept. No ROS processes: the end-to-end refusals through the real
-parameter service are tests/test_nodes_e2e.py."""
+parameter service are tests/test_param_refusals.py."""
 from __future__ import annotations
 
 import math

@@ -9,7 +9,7 @@ import re
 import time
 
 import pytest
-from test_nodes_e2e import X
+from liveloop import X
 
 CASE = """\
 version: 1
@@ -242,8 +242,8 @@ def test_a_late_controller_gets_the_plant_clock_after_the_events_history_forgot_
     lockstep plant never skips, so its one plant_clock message is the latched one."""
     import json
 
+    from liveloop import last_diag
     from std_msgs.msg import String
-    from test_nodes_e2e import last_diag
 
     from gimc_ros.ros import plant_clock
     from gimc_ros.ros.qos import EVENTS_QOS, STATE_QOS

@@ -11,8 +11,7 @@ import signal
 import time
 
 import numpy as np
-from liveloop import REALTIME, wait_for, wait_levitated
-from test_nodes_e2e import X, last_diag
+from liveloop import REALTIME, X, last_diag, wait_for, wait_levitated
 
 
 def test_bad_measurements_are_held_counted_and_reported(nodes, probe):

@@ -1,8 +1,8 @@
 """The parameters of both nodes: the one source of truth.
 
 The nodes declare these; ``gimc docs`` writes params/*.yaml and docs/parameters.md from them;
-``tests/test_layout.py`` checks that those files match, and ``tests/test_nodes_e2e.py`` pins
-the ranges against an independent table.
+``tests/test_layout.py`` checks that those files match; ``tests/test_params.py`` pins the ranges
+against an independent table, and ``tests/test_param_refusals.py`` through the running nodes.
 """
 from __future__ import annotations
 
