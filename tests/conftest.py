@@ -21,9 +21,13 @@ from pathlib import Path
 
 import pytest
 
+# the shared helpers' asserts report their operands as the test modules' do
+pytest.register_assert_rewrite("liveloop", "effects_rig", "effects_tap")
+
 ROOT = Path(__file__).resolve().parents[1]
 LOCK_DIR = Path("/tmp/gimc_ros_domain_locks")
-DOMAINS = range(100, 231)
+PARAM_EFFECTS_DOMAIN = 174  #: tests/effects_rig.py's own, fixed (its lock is the same kind)
+DOMAINS = [d for d in range(100, 231) if d != PARAM_EFFECTS_DOMAIN]
 _used: set[int] = set()
 
 

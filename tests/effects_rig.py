@@ -15,8 +15,8 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
-from conftest import clear_stale_shm_ports, stop_processes
-from effects_tap import DOMAIN, LOCK_DIR, ROOT, TS_S, X0_M, Tap, X
+from conftest import LOCK_DIR, clear_stale_shm_ports, stop_processes
+from effects_tap import DOMAIN, ROOT, TS_S, X0_M, Tap, X
 
 
 class Rig:
@@ -363,13 +363,15 @@ def rig_for_module(tmp_path_factory):
             assert time.monotonic() < end, f"ROS_DOMAIN_ID {DOMAIN} stayed locked for 300 s"
             time.sleep(0.5)
     clear_stale_shm_ports(DOMAIN)  # as conftest's allocator does for its domains
-    r = Rig(tmp_path_factory.mktemp("param_effects"))
+    r = None
     try:
+        r = Rig(tmp_path_factory.mktemp("param_effects"))
         r.start()
         r.wait_k(1000)  # levitating, the detector armed
         yield r
     finally:
-        r.close()
+        if r is not None:
+            r.close()
         fcntl.flock(lock, fcntl.LOCK_UN)
         lock.close()
 

@@ -10,13 +10,13 @@ import threading
 from pathlib import Path
 
 import numpy as np
+from conftest import PARAM_EFFECTS_DOMAIN
 
 ROOT = Path(__file__).resolve().parents[1]
-#: a fixed ROS_DOMAIN_ID of the parameter-effect modules' own (no other test uses 174); their rig
-#: locks it in conftest's lock directory, so conftest's allocator (100-230) never hands it out
-#: while one runs, and two runs wait for each other (the modules' rigs run one after the other)
-DOMAIN = 174
-LOCK_DIR = Path("/tmp/gimc_ros_domain_locks")
+#: the parameter-effect modules' fixed ROS_DOMAIN_ID (conftest's allocator never hands it out);
+#: their rig locks it in conftest's lock directory, so two runs wait for each other (the
+#: modules' rigs run one after the other)
+DOMAIN = PARAM_EFFECTS_DOMAIN
 TS_S = 1e-3
 X = 5e-3  #: operating gap
 
@@ -142,8 +142,13 @@ class Tap:
                         self._kc = k
 
     def stop(self):
+        """Stop the thread and destroy the raw subscriptions and the wait set: they hold the node
+        and the context, so the DDS participant would outlive ``RosSession.close`` without it."""
         self._stop.set()
         self._thread.join(timeout=2.0)
+        for _, s, _ in self._subs:
+            s.destroy_when_not_in_use()
+        self._ws.destroy_when_not_in_use()
 
 
 # ------------------------------------------------------------------------------------ the rig

@@ -2,7 +2,7 @@
 item 2): each is set through the real SetParameters service on real plant_sim_node and
 controller_node processes over DDS, and the test asserts a change of a topic (or of a
 diagnostic the loop computes) with a direction and a rough size, predicted independently:
-from the force law (8)-(9) with Table I's constants written out in tests/effects_tap.py (not imported), from the
+from the force law (8)-(9) with Table I's constants written out in tests/effects_tap.py (not imported from gimc_ros), from the
 documented timing model, or from the parameter's documented meaning (docs/parameters.md).
 
 One node pair for the module (tests/effects_rig.py) (lockstep: deterministic in sample count, whatever the load

@@ -1,7 +1,8 @@
-"""Parameters refused and applied, on real processes over real DDS: every bad value of the
-hand-written tables below (ranges from the paper and docs/parameters.md, not from the specs)
-refused with its value and range and the old value kept; params files in any namespace; the
-`gimc param` CLI's exit codes."""
+"""Parameters refused and applied, on real processes over real DDS: each runtime parameter's bad
+values (``bad_values``: NaN, infinities, wrong types, out of range, built per spec) and the
+hand-written rows below, which pin the real ranges (from the paper and docs/parameters.md, not
+from the specs), refused with the value and the range and the old value kept; params files in
+any namespace; the `gimc param` CLI's exit codes."""
 from __future__ import annotations
 
 import time
