@@ -1,9 +1,9 @@
 """Fixtures for the end-to-end tests: real node processes over real DDS.
 
-Every test gets its own ROS_DOMAIN_ID (100-230), reserved with an flock in /tmp so concurrent
-pytest runs on the same machine never share one, never reused within a session; every process
-runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, in its own process group, and is killed
-(SIGINT, then SIGKILL of the group) at teardown. Every wait has a timeout.
+Every test gets its own ROS_DOMAIN_ID (100-230 less 174, the parameter rig's), reserved with an
+flock in /tmp so concurrent pytest runs on the same machine never share one, never reused within a
+session; every process runs with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, in its own process
+group, and is killed (SIGINT, then SIGKILL of the group) at teardown. Every wait has a timeout.
 """
 from __future__ import annotations
 
@@ -105,7 +105,7 @@ def _reserve_domain():
             fcntl.flock(f, fcntl.LOCK_UN)
             f.close()
         return
-    raise RuntimeError("no free ROS_DOMAIN_ID in 100-230")
+    raise RuntimeError("no free ROS_DOMAIN_ID in 100-230 (less 174)")
 
 
 #: what a hot loop may leave allocated and peak at, in bytes: its state at the end holds a few

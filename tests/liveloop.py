@@ -28,13 +28,17 @@ def assert_levitated(probe, t_from=0.0, min_samples=100):
     return dev
 
 
-def last_diag(probe, node, key=None, timeout=5.0):
+def last_diag(probe, node, key=None, timeout=5.0, nodes=None):
+    """``node``'s latest /diagnostics (stamp, values), waited for up to ``timeout`` s (with ``key``
+    among its values); with ``nodes``, fails at once when a node process has exited."""
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         with probe.lock:
             lst = list(probe.diag.get(node, []))
         if lst and (key is None or key in lst[-1][1]):
             return lst[-1]
+        if nodes is not None:
+            nodes.alive()
         time.sleep(0.05)
     raise AssertionError(f"no /diagnostics from {node} within {timeout} s (have {list(probe.diag)})")
 
@@ -56,12 +60,16 @@ def fault_time(probe, name, timeout=20.0):
 REALTIME = ("-p", "timing:=realtime", "-p", "true_state_every:=5")
 
 
-def wait_for(pred, timeout, what):
+def wait_for(pred, timeout, what, nodes=None):
+    """``pred()``'s first true value within ``timeout`` s; with ``nodes``, also fails at once
+    when one of the node processes has exited (its log in the message)."""
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         v = pred()
         if v:
             return v
+        if nodes is not None:
+            nodes.alive()
         time.sleep(0.005)
     raise AssertionError(f"timed out after {timeout} s waiting for {what() if callable(what) else what}")
 

@@ -154,7 +154,7 @@ def test_the_op_queue_size_is_the_c_one_and_holds_a_whole_reference_schedule(des
     table takes the schedule."""
     import re
 
-    from test_plant_startup import _controller_side, _Ops
+    from controller_side import Ops, controller_side
 
     from gimc_ros.ros.plant_clock import PlantClock
     from gimc_ros.ros.qos import EVENTS_QOS
@@ -162,8 +162,8 @@ def test_the_op_queue_size_is_the_c_one_and_holds_a_whole_reference_schedule(des
     src = native.SOURCE.read_text()
     c = {k: int(v) for k, v in re.findall(r"#define (MAX_OPS|MAX_REFS) (\d+)", src)}
     assert c["MAX_OPS"] == native.MAX_OPS and native.MAX_REFERENCE_EVENTS <= c["MAX_REFS"]
-    ops = _Ops()
-    side = _controller_side([(0.001 * (i + 1), 0.0) for i in range(native.MAX_REFERENCE_EVENTS)], ops)
+    ops = Ops()
+    side = controller_side([(0.001 * (i + 1), 0.0) for i in range(native.MAX_REFERENCE_EVENTS)], ops)
     side._on_plant_clock(type("M", (), {"data": PlantClock("realtime", 10**18, 5_000_000).encode()})())
     (group,) = ops.groups
     sync = native.config_ops(GimcStepper(design, load_threshold())) + [("switch_reset", 0, 0)]

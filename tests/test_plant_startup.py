@@ -9,7 +9,8 @@ import re
 import time
 
 import pytest
-from liveloop import X
+from controller_side import Ops, controller_side
+from liveloop import X, wait_for
 
 CASE = """\
 version: 1
@@ -109,15 +110,6 @@ def test_lockstep_sample0_waits_for_every_plant_clock_reader_to_acknowledge(node
         reader.wait(10)
 
 
-def _wait_for(pred, timeout, what, nodes=None):
-    end = time.monotonic() + timeout
-    while not pred():
-        if nodes is not None:
-            nodes.alive()
-        assert time.monotonic() < end, f"timed out after {timeout} s waiting for {what}"
-        time.sleep(0.02)
-
-
 def _last_report(probe) -> dict:
     """The controller's latest /diagnostics values ({} before the first)."""
     with probe.lock:
@@ -165,8 +157,8 @@ def test_old_stamps_before_the_plant_clock_hold_evidence_only_once_the_detector_
         QoSProfile(depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT))
     pub = node.create_publisher(Range, "gap", SENSOR_QOS)
     clock_pub = node.create_publisher(String, "plant_clock", STATE_QOS)
-    _wait_for(lambda: pub.get_subscription_count() > 1, 30, "the controller's gap subscription", nodes)
-    _wait_for(lambda: _last_report(probe).get("lifecycle") == "active", 30, "an active controller", nodes)
+    wait_for(lambda: pub.get_subscription_count() > 1, 30, "the controller's gap subscription", nodes)
+    wait_for(lambda: _last_report(probe).get("lifecycle") == "active", 30, "an active controller", nodes)
     m = Range()
     m.range = X
     k, clock_at = 0, None
@@ -184,7 +176,7 @@ def test_old_stamps_before_the_plant_clock_hold_evidence_only_once_the_detector_
             return [v for _, v in probe.diag["/controller"] if v.get("lifecycle") == "active"]
 
     # then 0.2 s or more without measurements: stale, were it not lockstep
-    _wait_for(lambda: sum(v["received"] >= n for v in active_reports()) >= 2, 10, "two reports of the last sample", nodes)
+    wait_for(lambda: sum(v["received"] >= n for v in active_reports()) >= 2, 10, "two reports of the last sample", nodes)
     reports = active_reports()
     assert all(v["lost_peer_events"] == 0 for v in reports), "a lost peer re-armed the detector: no count to check"
     unknown = [(v["received"], v["late_samples"]) for v in reports if v["plant_timing"] == "unknown"]
@@ -223,7 +215,7 @@ def test_a_clock_waiting_at_activation_is_applied_before_the_loop_commands(probe
     node = None
     try:
         node = ControllerNode(parameter_overrides=[Parameter("scenario_file", value=str(case))])
-        _wait_for(lambda: clock_pub.get_subscription_count() >= 2, 30, "the controller's plant_clock reader")
+        wait_for(lambda: clock_pub.get_subscription_count() >= 2, 30, "the controller's plant_clock reader")
         assert clock_pub.wait_for_all_acked(Duration(seconds=10)), "plant_clock not acknowledged"
         node.trigger_configure()
         node.trigger_activate()
@@ -326,41 +318,6 @@ def test_a_reference_schedule_too_long_for_the_native_loop_is_refused_by_count(n
     assert f"{n} reference events" in nodes.log("controller") and "takes at most" not in nodes.log("controller")
 
 
-class _Ops:
-    """The native loop's op queue, as the controller posts to it (groups in order)."""
-
-    def __init__(self):
-        self.groups = []
-
-    def post(self, items):
-        self.groups.append(list(items))
-
-
-def _controller_side(refs, native):
-    """The controller's plant_clock and scenario logic without a node (executor side)."""
-    from controller_node.native_path import ControllerNativePath
-    from controller_node.node import ControllerNode
-    from controller_node.plant_events import ControllerPlantEvents
-    from controller_node.scenario import ControllerScenario
-
-    class Side(ControllerPlantEvents, ControllerScenario, ControllerNativePath):
-        def __init__(self):
-            ControllerNode._init_state(self)  # the node's own fields, as at its construction
-            self._ref_events, self.native = refs, native
-            self.reference_m, self.posted, self.warnings = 0.0, [], []
-
-        def get_logger(self):
-            return self
-
-        def warning(self, text):
-            self.warnings.append(text)
-
-        def _post_reference(self, value, sns):
-            self.posted.append((value, sns))
-
-    return Side()
-
-
 def test_the_reference_schedule_follows_the_plant_clock_through_skips_restarts_and_late_joins():
     """Sample 0's stamp A, then skips of 2 and 3 ms, then a new run at B; and a controller that
     joins at A with 7 ms already skipped. The Python schedule's shift is the clock's total; the
@@ -370,8 +327,8 @@ def test_the_reference_schedule_follows_the_plant_clock_through_skips_restarts_a
 
     A, B, ms = 10**18, 2 * 10**18, 1_000_000
     msg = lambda c: type("M", (), {"data": c.encode()})()  # noqa: E731
-    ops = _Ops()
-    side = _controller_side([(0.010, 0.001), (0.020, 0.0)], ops)
+    ops = Ops()
+    side = controller_side([(0.010, 0.001), (0.020, 0.0)], ops)
     side._on_plant_clock(msg(PlantClock("realtime", A, 0)))
     assert side.plant_lockstep is False and side._stamp_shift_ns == 0
     assert side._ref_stamps == [(A + 10 * ms, 0.001), (A + 20 * ms, 0.0)] and side._ref_next == A + 10 * ms
@@ -389,10 +346,10 @@ def test_the_reference_schedule_follows_the_plant_clock_through_skips_restarts_a
     side._on_plant_clock(msg(PlantClock("lockstep", B, 0)))  # a new plant run
     assert side.plant_lockstep is True and side._stamp_shift_ns == 0 and side._ref_next == B + 10 * ms
     assert ops.groups[-1][0] == ("lockstep", 1.0, 0) and ops.groups[-1][-1] == ("shift", 0, 0)
-    late = _controller_side([(0.010, 0.001)], _Ops())
+    late = controller_side([(0.010, 0.001)], Ops())
     late._on_plant_clock(msg(PlantClock("realtime", A, 7 * ms)))
     assert late._stamp_shift_ns == 7 * ms and late.native.groups[0][-1] == ("shift", 0, 7 * ms)
-    bare = _controller_side([], _Ops())  # no scenario: the shift kept, no schedule sent
+    bare = controller_side([], Ops())  # no scenario: the shift kept, no schedule sent
     bare._on_plant_clock(msg(PlantClock("realtime", A, 7 * ms)))
     assert bare._stamp_shift_ns == 7 * ms and bare.native.groups == [[("lockstep", 0.0, 0)]]
     bare._on_plant_clock(type("M", (), {"data": '{"timing": "fast"}'})())

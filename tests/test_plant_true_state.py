@@ -7,6 +7,7 @@ import threading
 
 import numpy as np
 import pytest
+from liveloop import last_diag
 
 from gimc_ros.sim import trace
 
@@ -40,8 +41,9 @@ def test_true_state_is_the_state_of_its_sample(nodes, probe, tmp_path, hot_path)
                         node_args=("--trace-out", str(out)))
     nodes.start("controller", *rt)
     probe.wait_sim(3.0, timeout=60, procs=nodes)
-    with probe.lock:
-        _, d = probe.diag["/plant_sim"][-1]
+    # waited for, not read at t_sim 3 s: beside the hog a reliable /diagnostics sample can reach
+    # the lagging probe seconds late (a clean-clone run had none by then, three periods in)
+    _, d = last_diag(probe, "/plant_sim", "hot_path", timeout=30, nodes=nodes)
     assert d["hot_path"] == hot_path and d["simulator"] == hot_path, d
     nodes.alive()
     from conftest import stop_processes
