@@ -7,7 +7,7 @@ import threading
 
 import numpy as np
 import pytest
-from liveloop import last_diag
+from liveloop import last_diag, wait_for
 
 from gimc_ros.sim import trace
 
@@ -45,6 +45,14 @@ def test_true_state_is_the_state_of_its_sample(nodes, probe, tmp_path, hot_path)
     # the lagging probe seconds late (a clean-clone run had none by then, three periods in)
     _, d = last_diag(probe, "/plant_sim", "hot_path", timeout=30, nodes=nodes)
     assert d["hot_path"] == hot_path and d["simulator"] == hot_path, d
+
+    def received():
+        with lock:
+            return len(states)
+
+    # waited for, not counted at t_sim 3 s: beside the hog the lagging probe matched true_state
+    # ~2.4 s after the plant's sample 0 and had 69 (best effort: none before the match)
+    wait_for(lambda: received() > 100, 30, lambda: f"over 100 true_state messages (have {received()})", nodes)
     nodes.alive()
     from conftest import stop_processes
 
