@@ -13,6 +13,16 @@ import numpy as np
 from liveloop import REALTIME, X, active_names, contacts_since, last_diag, wait_for, wait_levitated
 
 
+def _diag_since(probe, node, key, t_wall, nodes):
+    """``node``'s first /diagnostics with ``key``, stamped at or after wall time ``t_wall``, waited for
+    up to 30 s (not the latest after a fixed sleep: beside a CPU hog the probe's copy can come late)."""
+    def found():
+        with probe.lock:
+            return next((v for s, v in probe.diag.get(node, []) if s >= t_wall and key in v), None)
+
+    return wait_for(found, 30.0, lambda: f"a /diagnostics of {node} with {key} stamped after {t_wall:.3f}", nodes)
+
+
 def test_host_freeze_of_both_nodes_is_not_a_lost_peer(nodes, probe):
     """A VM pause freezes both processes (seen: 333 ms every few minutes in a soak). The controller,
     resumed first, must not read the silence it slept through as a lost plant (coil off, the ball
@@ -47,17 +57,16 @@ def test_host_freeze_of_both_nodes_is_not_a_lost_peer(nodes, probe):
             os.sched_setscheduler(0, old[0], old[1])
     assert t1 - t0 < 0.1 and t3 - t2 < 0.15, (t1 - t0, t3 - t2)  # the freeze was what it says
     t_back = probe.t_sim
-    wait_for(lambda: probe.t_sim > t_back + 1.0, 20.0, "1 s of simulation after the freeze")
-    nodes.alive()
-    time.sleep(1.2)  # a /diagnostics period: the status after the freeze
-    _, d = last_diag(probe, "/controller", "own_stalls")
+    wait_for(lambda: probe.t_sim > t_back + 1.0, 20.0, "1 s of simulation after the freeze", nodes)
+    t_wall = time.time()  # the statuses from here on count the freeze
+    d = _diag_since(probe, "/controller", "own_stalls", t_wall, nodes)
     assert d["lost_peer_events"] == 0 and "SAFE" not in active_names(probe)[n_active:], d
     g = probe.gaps(t_freeze)
     print(f"freeze of both at t={t_freeze:.3f} s: max |gap - X| after it {np.max(np.abs(g[:, 1] - X)) * 1e3:.3f} mm, "
           f"contacts {probe.contacts()}, switches {active_names(probe)[n_active:]}")
     assert not contacts_since(probe, t_up), (t_up, t_freeze, probe.contacts())
     assert d["own_stalls"] >= 1, d  # and it knew why the measurements paused
-    _, p = last_diag(probe, "/plant_sim", "stall_skips")
+    p = _diag_since(probe, "/plant_sim", "stall_skips", t_wall, nodes)
     # the plant, frozen for >= 0.42 s, counts the freeze as a stall skip and as its tick lateness
     # (the native path once recorded the re-slept wake-up after the skip instead)
     assert p["stall_skips"] >= 1 and p["max_tick_lateness_us"] >= 0.8e6 * (t3 - t1 - 0.1), (p, t3 - t1)
@@ -78,10 +87,8 @@ def test_plant_paused_for_a_third_of_a_second_is_ridden_through(nodes, probe):
     time.sleep(0.333)
     os.killpg(plant.pid, signal.SIGCONT)
     t_back = probe.t_sim
-    wait_for(lambda: probe.t_sim > t_back + 1.0, 20.0, "1 s of simulation after the pause")
-    nodes.alive()
-    time.sleep(1.2)  # a /diagnostics period
-    _, d = last_diag(probe, "/controller", "lost_peer_events")
+    wait_for(lambda: probe.t_sim > t_back + 1.0, 20.0, "1 s of simulation after the pause", nodes)
+    d = _diag_since(probe, "/controller", "lost_peer_events", time.time(), nodes)  # a status that counts the pause
     print(f"plant paused 333 ms: lost peers {d['lost_peer_events']}, stale "
           f"{d['stale_events']}, contacts {contacts_since(probe, t_up)}, states {active_names(probe)[n_active:]}")
     assert d["stale_events"] >= 1, d  # it noticed the silence

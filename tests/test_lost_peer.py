@@ -88,7 +88,14 @@ def test_lost_plant_safe_state_then_reinitialised_on_return(nodes, probe):
         probe.states.clear()
         probe.events[:] = [e for e in probe.events if e.get("kind") == "start"]
     time.sleep(2.5)  # wall clock: the probe's t_sim comes from stamps, which a stall moves on
-    nodes.alive()
+
+    def n_states():
+        with probe.lock:
+            return len(probe.states)
+
+    # and the samples themselves waited for: best effort, none before the probe has matched the
+    # new plant's true_state (a lagging probe matched another test's stream 2.4 s in, hog run 12 on dc06eed)
+    wait_for(lambda: n_states() > 60, 30, lambda: f"over 60 true_state samples of the new plant (have {n_states()})", nodes)
     with probe.lock:
         g = np.array(probe.states)
         stalls = [e for e in probe.events if e.get("kind") == "stall"]

@@ -123,7 +123,7 @@ def test_realtime_1khz_every_sample_published_and_answered(nodes, probe, tmp_pat
     start_pair(nodes, plant_args=("-p", "timing:=realtime", "-p", "true_state_every:=20", *rt),
                ctl_args=rt)
     probe.wait_sim(1.0, timeout=60, procs=nodes)
-    last_diag(probe, "/plant_sim", "published")
+    last_diag(probe, "/plant_sim", "published", timeout=30, nodes=nodes)
     n0 = len(probe.diag["/plant_sim"]) - 1
     end = time.monotonic() + 60
     while len(probe.diag["/plant_sim"]) < n0 + 16:  # 15 diagnostics periods, ~15 s
