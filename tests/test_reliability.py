@@ -109,11 +109,12 @@ def test_overload_on_both_cores_nothing_crashes_misses_counted_loop_recovers(nod
             os.killpg(h.pid, signal.SIGKILL)
             h.wait(timeout=5)
     t1 = time.time()
+    time.sleep(4.0)  # as before: 2-3 statuses of each from 1.5 s after the load (dt below spans 1-2 periods)
 
     def n_after():
         return len(_diag_after(probe, "/plant_sim", t1 + 1.5)), len(_diag_after(probe, "/controller", t1 + 1.5))
 
-    # waited for, not read after a fixed 4 s: beside a CPU hog the probe's copies can come a second late
+    # and waited for, not read once: beside a CPU hog the probe's copies can come a second late
     wait_for(lambda: min(n_after()) >= 2, 30, lambda: f"2 /diagnostics of each node from 1.5 s after the load "
              f"(plant, controller: {n_after()})", nodes)
     assert not nodes.log("plant").count("Traceback") and not nodes.log("controller").count("Traceback")
