@@ -21,7 +21,8 @@ class PlantStatus:
                "stall_skips": self.ticks.skips,
                "published_true_state": -(-published // self.v["true_state_every"]),
                "gap_m": self.sim.gap_m, "contact": self.sim.contact, "period_ns": self.period_ns,
-               "timing": self.timing, "stamp0_ns": self._t0_wall - self.ticks.skipped_ns}
+               "timing": self.timing, "stamp0_ns": self._t0_wall - self.ticks.skipped_ns,
+               "hot_path": "native" if self.io else "python", "loop_handbacks": self.handbacks}
         for name, key in (("slot", "slot"), ("late", "tick_lateness_ns"), ("lat", "latency_ns"), ("pub", "gap_publish_ns"),
                           ("rtt", "publish_to_command_ns"), ("apply", "command_apply_ns")):
             out[key] = self.probe[name].a[:n].tolist() if name in self.probe else []

@@ -188,8 +188,8 @@ class NodeProcs:
         return stop_processes([p for _, p, _ in self.procs])
 
 
-def stop_processes(procs) -> list:
-    """SIGINT to each process group, SIGKILL after 5 s; the exit codes."""
+def stop_processes(procs, timeout_s: float = 5.0) -> list:
+    """SIGINT to each process group, SIGKILL after ``timeout_s``; the exit codes."""
     for p in procs:
         if p.poll() is None:
             try:
@@ -199,7 +199,7 @@ def stop_processes(procs) -> list:
     codes = []
     for p in procs:
         try:
-            p.wait(timeout=5)
+            p.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
             try:
                 os.killpg(p.pid, signal.SIGKILL)

@@ -43,6 +43,12 @@ def last_diag(probe, node, key=None, timeout=5.0, nodes=None):
     raise AssertionError(f"no /diagnostics from {node} within {timeout} s (have {list(probe.diag)})")
 
 
+def diags_since(probe, node, t_wall):
+    """``node``'s /diagnostics values so far stamped at or after wall time ``t_wall``, oldest first."""
+    with probe.lock:
+        return [v for s, v in probe.diag.get(node, []) if s >= t_wall]
+
+
 def fault_time(probe, name, timeout=20.0):
     """Simulation time at which the plant applied the change (its 'param' event). In lockstep
     the simulation runs faster than the wall clock, so this is later than the request by a

@@ -10,15 +10,14 @@ import signal
 import time
 
 import numpy as np
-from liveloop import REALTIME, X, active_names, contacts_since, last_diag, wait_for, wait_levitated
+from liveloop import REALTIME, X, active_names, contacts_since, diags_since, last_diag, wait_for, wait_levitated
 
 
 def _diag_since(probe, node, key, t_wall, nodes):
     """``node``'s first /diagnostics with ``key``, stamped at or after wall time ``t_wall``, waited for
     up to 30 s (not the latest after a fixed sleep: beside a CPU hog the probe's copy can come late)."""
     def found():
-        with probe.lock:
-            return next((v for s, v in probe.diag.get(node, []) if s >= t_wall and key in v), None)
+        return next((v for v in diags_since(probe, node, t_wall) if key in v), None)
 
     return wait_for(found, 30.0, lambda: f"a /diagnostics of {node} with {key} stamped after {t_wall:.3f}", nodes)
 

@@ -81,11 +81,13 @@ def test_controller_lifecycle_through_the_standard_services(nodes, probe):
     assert probe.s.wait_for(lambda: len(cmds) > 500, 20.0), f"only {len(cmds)} commands when active"
     n_active = len(cmds)
     assert change(Transition.TRANSITION_DEACTIVATE) and state() == "inactive"
-    t_off = time.monotonic()
     time.sleep(0.5)
-    after = [c for t, c in cmds if t > t_off + 0.05]
-    assert after == [] or set(after) == {0.0}, after[:5]  # at most the coil-off command itself
-    assert any(c == 0.0 for _, c in cmds[n_active - 5:]), "no coil-off command at deactivate"
+    # told by order, not by the time of reception (the probe can lag the nodes beside a CPU hog):
+    # the coil-off command, and nothing but coil-off after it (the levitating loop's are ~0.5 A)
+    tail = [c for _, c in cmds[n_active - 5:]]
+    assert 0.0 in tail, f"no coil-off command at deactivate: {tail[-5:]}"
+    off = tail.index(0.0)
+    assert set(tail[off:]) == {0.0}, f"commands after the coil-off: {tail[off:off + 10]}"
     assert probe.s.wait_for(lambda: probe.active and probe.active[-1][1] == "SAFE", 10.0), probe.active
     assert change(Transition.TRANSITION_CLEANUP) and state() == "unconfigured"
     nodes.alive()

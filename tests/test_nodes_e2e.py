@@ -28,9 +28,9 @@ def test_nominal_lockstep_levitates_without_switching(nodes, probe):
     assert probe.s.wait_for(lambda: probe.active, 20.0), "no active_controller"
     names = [n for _, n in probe.active]
     assert set(names) == {"K0"}, f"active controller changed: {probe.active}"
-    _, c = last_diag(probe, "/controller", "switches")
+    _, c = last_diag(probe, "/controller", "switches", timeout=30, nodes=nodes)
     assert c["switches"] == 0 and c["switch_on"] is False
-    _, p = last_diag(probe, "/plant_sim", "timeouts")
+    _, p = last_diag(probe, "/plant_sim", "timeouts", timeout=30, nodes=nodes)
     assert p["timing"] == "lockstep"
     # every sample answered or counted as a timeout (the last may be in flight); a VM freeze
     # longer than lockstep_timeout_s (0.1 s; this VM froze for ~335 ms at times) costs a timeout

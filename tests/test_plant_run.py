@@ -20,7 +20,6 @@ import time
 
 import numpy as np
 import pytest
-from liveloop import wait_for
 
 from gimc_ros.control.plant import NOMINAL
 from gimc_ros.ros import plant_native as pn
@@ -209,15 +208,12 @@ def test_every_sample_of_the_live_loop_is_the_sensor_model(nodes, probe, tmp_pat
     assert ok, why
     assert plant.wait(timeout=60) == 0  # --duration: it stops itself, and writes the trace
 
-    def late_status():  # the probe may lag: its copy of a status from the run's second half
-        with probe.lock:
-            d = ([{}] + [v for _, v in probe.diag.get("/plant_sim", [])])[-1]
-        return d if int(d.get("published", 0)) > n_run // 2 else None
-
-    d = wait_for(late_status, 10.0, f"a status of the plant from past sample {n_run // 2}")
-    assert d["hot_path"] == hot_path, d
+    # the whole run's figures from the plant itself (--stats-out), not from a status the lagging
+    # probe may never get once the plant has exited
+    pr = json.loads(stats.read_text())
+    assert pr["hot_path"] == hot_path, {k: pr[k] for k in ("hot_path", "published", "loop_handbacks")}
     if hot_path == "native":
-        assert 0 < d["loop_handbacks"] < d["published"] / 2, f"{d['loop_handbacks']} pio_run calls for {d['published']} samples"
+        assert 0 < pr["loop_handbacks"] < pr["published"] / 2, f"{pr['loop_handbacks']} pio_run calls for {pr['published']} samples"
     t = trace.read(out)
     k, x, y = t["k"], t["gap_m"], t["y_m"]
     assert np.array_equal(k, np.arange(n_run)), f"{len(k)} rows, not samples 0 ... {n_run - 1} once each"
@@ -237,14 +233,12 @@ def test_every_sample_of_the_live_loop_is_the_sensor_model(nodes, probe, tmp_pat
     # reason: after the request left (a stall skip holds the samples back from the wall clock by
     # the skipped slots; a sample up to STALL_NS, 5 ms, late is not skipped: the - 5), by the
     # reply's sample + 200
-    skipped = json.loads(stats.read_text())["stall_skipped_samples"]
+    skipped = pr["stall_skipped_samples"]
     assert k_sent - skipped - 5 <= k2 <= k_done + 200, \
         f"set at wall-clock sample {k_sent:.0f}, replied by {k_done:.0f}, effective at sample {k2} ({skipped} slots skipped)"
-    pr = json.loads(stats.read_text())
     n_k = len(k)
     slot, late = np.array(pr["slot"][:n_k]), np.array(pr["tick_lateness_ns"][:n_k])
     lat, rtt = np.array(pr["latency_ns"][:n_k]), np.array(pr["publish_to_command_ns"][:n_k])
-    skipped = pr["stall_skipped_samples"]
     assert np.all(slot >= np.arange(n_k)) and np.all(np.diff(slot) >= 1) and slot[-1] <= n_k - 1 + skipped, "slots"
     assert np.all(np.isfinite(late)) and np.all(late >= 0), "a sample without its lateness"
     own = np.isfinite(rtt)

@@ -56,7 +56,8 @@ def test_true_state_is_the_state_of_its_sample(nodes, probe, tmp_path, hot_path)
     nodes.alive()
     from conftest import stop_processes
 
-    assert stop_processes([plant]) == [0]  # the trace is written on the way out
+    # the trace is written on the way out: up to ~60 s of samples, beside the hog (so not the 5 s)
+    assert stop_processes([plant], timeout_s=30.0) == [0]
     with lock:
         st = dict(states)
     t = trace.read(out)

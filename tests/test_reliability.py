@@ -11,7 +11,7 @@ import signal
 import time
 
 import numpy as np
-from liveloop import REALTIME, X, last_diag, wait_for, wait_levitated
+from liveloop import REALTIME, X, diags_since, last_diag, wait_for, wait_levitated
 
 
 def test_bad_measurements_are_held_counted_and_reported(nodes, probe):
@@ -78,11 +78,6 @@ def _busy_cpu_s() -> float:
     return busy / os.sysconf("SC_CLK_TCK")
 
 
-def _diag_after(probe, node, t_wall):
-    with probe.lock:
-        return [v for s, v in probe.diag.get(node, []) if s >= t_wall]
-
-
 def test_overload_on_both_cores_nothing_crashes_misses_counted_loop_recovers(nodes, probe):
     """Four busy processes (two per core, normal priority) for 5 s, real time, the nodes as
     shipped (their loops at SCHED_FIFO where permitted): both keep running, the counters stay
@@ -112,15 +107,15 @@ def test_overload_on_both_cores_nothing_crashes_misses_counted_loop_recovers(nod
     time.sleep(4.0)  # as before: 2-3 statuses of each from 1.5 s after the load (dt below spans 1-2 periods)
 
     def n_after():
-        return len(_diag_after(probe, "/plant_sim", t1 + 1.5)), len(_diag_after(probe, "/controller", t1 + 1.5))
+        return len(diags_since(probe, "/plant_sim", t1 + 1.5)), len(diags_since(probe, "/controller", t1 + 1.5))
 
     # and waited for, not read once: beside a CPU hog the probe's copies can come a second late
     wait_for(lambda: min(n_after()) >= 2, 30, lambda: f"2 /diagnostics of each node from 1.5 s after the load "
              f"(plant, controller: {n_after()})", nodes)
     assert not nodes.log("plant").count("Traceback") and not nodes.log("controller").count("Traceback")
 
-    plant = {k: _diag_after(probe, "/plant_sim", t) for k, t in (("before", t0 - 2.0), ("after", t1 + 1.5))}
-    ctl = {k: _diag_after(probe, "/controller", t) for k, t in (("before", t0 - 2.0), ("after", t1 + 1.5))}
+    plant = {k: diags_since(probe, "/plant_sim", t) for k, t in (("before", t0 - 2.0), ("after", t1 + 1.5))}
+    ctl = {k: diags_since(probe, "/controller", t) for k, t in (("before", t0 - 2.0), ("after", t1 + 1.5))}
     assert plant["before"] and ctl["before"] and len(plant["after"]) >= 2 and len(ctl["after"]) >= 2
     p0, c0 = plant["before"][0], ctl["before"][0]  # the last period before the load
     p1, c1 = plant["after"][0], ctl["after"][0]  # a period from 1.5 s after it

@@ -145,25 +145,30 @@ def test_detector_residual_ignores_the_energy_and_combined_uses_it(rig):
 
 @effect(("/controller", "ramp_s"))
 def test_ramp_s_spreads_the_switch_over_its_time(rig):
-    """ramp_s = 3 s: after the switch goes on (J_th = 1e-9), q's gain moves from 0 to 1 at
-    dt / ramp_s per sample: every /diagnostics during the ramp has 0 < q_gain < 1, and between
-    two of them q_gain grew by (measurements between them) x 1 ms / 3 s (+-5 %); then
-    active_controller K. With ramp_s = 0
+    """ramp_s = 10 s (the top of its range): after the switch goes on (J_th = 1e-9), q's gain
+    moves from 0 to 1 at dt / ramp_s per sample: every /diagnostics during the ramp has
+    0 < q_gain < 1, and between two of them q_gain grew by (measurements between them) x 1 ms /
+    10 s (+-5 %); then active_controller K. With ramp_s = 0
     (test_a_tiny_threshold_switches_the_nominal_loop) q_gain goes from 0 to 1 at once.
-    Catches: ramp_s ignored (no diagnostics inside a ramp), taken in other units."""
+    Catches: ramp_s ignored (no diagnostics inside a ramp), taken in other units.
+    The rig runs lockstep, as fast as the round trip (10-12 kHz seen), and /diagnostics comes
+    every 0.2 s of wall time: a 3 s ramp lasted 0.25-0.3 s and once had its only two
+    diagnostics 663 measurements apart (hog run 15 on 6d912df); 10 s spans 0.5 s even at 20 kHz."""
+    ramp_s = 10.0
     k0 = rig.reset(settle_s=0.1)
-    rig.set("/controller", "ramp_s", 3.0)
+    rig.set("/controller", "ramp_s", ramp_s)
     n0 = rig.n_diag("/controller")
     k = rig.set_ctl("threshold", 1e-9)
-    rig.wait_k(max(k, k0 + ARM) + 3100)
+    rig.wait_k(max(k, k0 + ARM) + int(ramp_s * 1000) + 100)
     rig.diag_after("/controller", n0, "q_gain", lambda d: d["threshold"] == 1e-9 and d["q_gain"] == 1.0)
     with rig.lock:
         ramp = [d for _, d in rig.diag["/controller"][n0:] if d.get("threshold") == 1e-9 and 0.0 < d["q_gain"] < 1.0]
-    assert len(ramp) >= 2, f"{len(ramp)} diagnostics inside the ramp"
+    seen = [(d["received"], d["q_gain"]) for d in ramp]
+    assert len(ramp) >= 2, f"{len(ramp)} diagnostics inside the ramp: {seen}"
     a, b = ramp[0], ramp[-1]
-    assert b["received"] - a["received"] >= 1000, (a, b)
+    assert b["received"] - a["received"] >= 1000, f"the ramp's diagnostics (received, q_gain): {seen}"
     slope = (b["q_gain"] - a["q_gain"]) / (b["received"] - a["received"])  # per measurement
-    assert TS_S / slope == pytest.approx(3.0, rel=0.05), [(d["received"], d["q_gain"]) for d in ramp]
+    assert TS_S / slope == pytest.approx(ramp_s, rel=0.05), seen
     assert all(d2["q_gain"] >= d1["q_gain"] for d1, d2 in zip(ramp, ramp[1:]))
     # (active_controller, depth 1, says 'K0->K' during the ramp, but a reader may get only the
     # latest state: not asserted)

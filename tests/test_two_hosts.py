@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import shm_port_report
 
 ROOT = Path(__file__).resolve().parents[1]
 NET = "198.18.77."
@@ -71,6 +72,16 @@ def _start(host, module, args, log, domain):
                             start_new_session=True)
 
 
+def _no_discovery(hosts, tmp_path, domain) -> str:
+    """The message when the two never match: both logs, both hosts' links and the domain's
+    shared-memory port files (once in ~60 full-suite runs the plant saw 0 gap subscribers for
+    55 s; cause not established)."""
+    logs = "\n".join(f"--- {n}.log:\n" + (tmp_path / f"{n}.log").read_text()[-1500:] for n in ("plant", "controller"))
+    links = "\n".join(_ip("-br", "addr", ns=h[0], check=False).stdout for h in hosts.values())
+    return f"no discovery across the veth link in 60 s (domain {domain})\n{logs}\n--- links:\n{links}" \
+           f"--- shm ports: {shm_port_report(domain)}"
+
+
 def test_loop_across_two_hosts_and_link_cut(two_hosts, tmp_path, ros_domain):
     ctl = _start(two_hosts["B"], "controller_node", ["--stats-out", str(tmp_path / "ctl.json")],
                  tmp_path / "controller.log", ros_domain)
@@ -82,7 +93,7 @@ def test_loop_across_two_hosts_and_link_cut(two_hosts, tmp_path, ros_domain):
         end = time.monotonic() + 60
         while "sample 0" not in (tmp_path / "plant.log").read_text():
             assert plant.poll() is None, (tmp_path / "plant.log").read_text()
-            assert time.monotonic() < end, "no discovery across the veth link"
+            assert time.monotonic() < end, _no_discovery(two_hosts, tmp_path, ros_domain)
             time.sleep(0.05)
         time.sleep(3.0)
         _ip("link", "set", "va", "down", ns=two_hosts["A"][0])  # cut the link
