@@ -15,6 +15,8 @@ NS = 1_000_000_000
 class ControllerLifecycle:
     """Mixed into :class:`controller_node.node.ControllerNode` (executor side)."""
 
+    _in_step = False  #: hot_path python: the loop thread is inside a sample (it may publish its command)
+
     def on_configure(self, state: State) -> TransitionCallbackReturn:
         """Build and check the design and the stepper from the current parameters."""
         try:
@@ -73,7 +75,10 @@ class ControllerLifecycle:
     def _coil_off(self) -> None:
         if self.native is not None:  # the loop owns the command publisher: it stops, then turns the coil off
             self._native_post(("commanding", 0, 0), ("coil_off", 0, 0))
-        else:
+        else:  # the loop thread may be inside a sample: its command goes out before the coil-off
+            end = time.monotonic() + 0.1
+            while self._in_step and time.monotonic() < end:
+                time.sleep(0.0002)
             s, ns = divmod(time.time_ns(), NS)  # answers no sample
             self.pub_cmd.publish(self._cmd_buf.pack(s, ns, float(NOMINAL.current_min_A)))
         self._active = None

@@ -105,8 +105,7 @@ class ControllerNode(ControllerLifecycle, ControllerScenario, ControllerStatus, 
         self._cmd_buf = JointStatePacker("coil")
         self._r_buf, self._f_buf, self._sw_buf = Float64Packer(), Float64Packer(), BoolPacker()
         self.pub_cmd = HotWriter(self, JointState, "coil_current", SENSOR_QOS)
-        self.pub_r = HotWriter(self, Float64, "residual", SENSOR_QOS)
-        self.pub_f = HotWriter(self, Float64, "residual_f", SENSOR_QOS)
+        self.pub_r, self.pub_f = (HotWriter(self, Float64, name, SENSOR_QOS) for name in ("residual", "residual_f"))
         self.pub_sw = HotWriter(self, Bool, "switch_state", SENSOR_QOS)
         self.sub_gap = HotReader(self, Range, "gap", LOOP_READER_QOS)
         self.pub_active = self.create_publisher(String, "active_controller", STATE_QOS)
@@ -124,8 +123,7 @@ class ControllerNode(ControllerLifecycle, ControllerScenario, ControllerStatus, 
 
     def _init_state(self) -> None:
         self.received = 0  # measurements received = answered (the four topics, one message each)
-        self.missed = 0
-        self.out_of_order = 0
+        self.missed = self.out_of_order = 0
         self.switches = 0
         self.last_switch_stamp_ns = 0  # stamp of the measurement at which the switch last changed
         self._last_stamp = 0
@@ -250,9 +248,11 @@ class ControllerNode(ControllerLifecycle, ControllerScenario, ControllerStatus, 
             if b is None:
                 self._watchdog(t_woke)
                 continue
+            self._in_step = True  # before the check: _coil_off waits for this sample's command
             while b is not None and self._commanding:
                 self._on_gap(b)
                 b = take()
+            self._in_step = False
 
     def _watchdog(self, now: int) -> None:
         """On a quiet wait (no measurement for stale/2): stale, then lost peer (coil off)."""

@@ -51,11 +51,15 @@ def _alive(pid: int) -> bool:
         return False
 
 
-def test_controller_lifecycle_through_the_standard_services(nodes, probe):
+@pytest.mark.parametrize("hot_path", ["native", "python"])
+def test_controller_lifecycle_through_the_standard_services(nodes, probe, hot_path):
     """autostart:=false: unconfigured and silent; configure -> inactive (still silent: the plant waits
     in its warm-up, sample 0 not yet taken); activate
     -> commands flow and the plant's ball is held; deactivate -> a coil-off command, 'SAFE', no
-    more commands; a transition that is not allowed from a state is refused."""
+    more commands after it; a transition that is not allowed from a state is refused. Both hot
+    paths: in C the loop posts its own coil-off; in Python the executor publishes it once the loop
+    thread's sample in flight has sent its command (else a ~0.5 A command could follow the coil-off
+    and the plant would hold it)."""
     from lifecycle_msgs.msg import Transition
     from lifecycle_msgs.srv import ChangeState, GetState
 
@@ -68,7 +72,7 @@ def test_controller_lifecycle_through_the_standard_services(nodes, probe):
 
     cmds = []
     probe.s.subscribe("coil_current", lambda m: cmds.append((time.monotonic(), m.effort[0])))
-    nodes.start("controller", "-p", "autostart:=false")
+    nodes.start("controller", "-p", "autostart:=false", "-p", f"hot_path:={hot_path}")
     nodes.start("plant", "-p", "timing:=realtime", "-p", "true_state_every:=5")
     assert state() == "unconfigured"
     assert not change(Transition.TRANSITION_ACTIVATE)  # not from unconfigured
@@ -81,11 +85,14 @@ def test_controller_lifecycle_through_the_standard_services(nodes, probe):
     assert probe.s.wait_for(lambda: len(cmds) > 500, 20.0), f"only {len(cmds)} commands when active"
     n_active = len(cmds)
     assert change(Transition.TRANSITION_DEACTIVATE) and state() == "inactive"
-    time.sleep(0.5)
     # told by order, not by the time of reception (the probe can lag the nodes beside a CPU hog):
     # the coil-off command, and nothing but coil-off after it (the levitating loop's are ~0.5 A)
-    tail = [c for _, c in cmds[n_active - 5:]]
-    assert 0.0 in tail, f"no coil-off command at deactivate: {tail[-5:]}"
+    def tail_now():
+        return [c for _, c in cmds[n_active - 5:]]
+
+    assert probe.s.wait_for(lambda: 0.0 in tail_now(), 10.0), f"no coil-off command at deactivate: {tail_now()[-5:]}"
+    time.sleep(0.5)  # for any command that would follow it
+    tail = tail_now()
     off = tail.index(0.0)
     assert set(tail[off:]) == {0.0}, f"commands after the coil-off: {tail[off:off + 10]}"
     assert probe.s.wait_for(lambda: probe.active and probe.active[-1][1] == "SAFE", 10.0), probe.active

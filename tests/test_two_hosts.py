@@ -77,7 +77,10 @@ def _no_discovery(hosts, tmp_path, domain) -> str:
     shared-memory port files (once in ~60 full-suite runs the plant saw 0 gap subscribers for
     55 s; cause not established)."""
     logs = "\n".join(f"--- {n}.log:\n" + (tmp_path / f"{n}.log").read_text()[-1500:] for n in ("plant", "controller"))
-    links = "\n".join(_ip("-br", "addr", ns=h[0], check=False).stdout for h in hosts.values())
+    try:
+        links = "\n".join(_ip("-br", "addr", ns=h[0], check=False).stdout for h in hosts.values())
+    except subprocess.SubprocessError as e:  # never hide the failure behind its report
+        links = repr(e)
     return f"no discovery across the veth link in 60 s (domain {domain})\n{logs}\n--- links:\n{links}" \
            f"--- shm ports: {shm_port_report(domain)}"
 
