@@ -363,7 +363,7 @@ def assert_domain_silent(session, domain: int, look_s: float = 0.3, linger_s: fl
 def probe(ros_domain):
     from gimc_ros.ros.session import RosSession
 
-    s = RosSession("pytest_probe", domain=ros_domain)
+    s = RosSession("pytest_probe", domain=ros_domain, call_timeout_s=20.0)
     assert_domain_silent(s, ros_domain)
     p = Probe(s)
     yield p

@@ -43,7 +43,7 @@ class Rig:
         self.active: list[tuple[int, str]] = []  #: (latest sample at reception, name)
         self.diag: dict[str, list[tuple[int, dict]]] = {}
         self._env_saved = {k: os.environ.get(k) for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")}
-        self.s = RosSession("pytest_effects", domain=DOMAIN)
+        self.s = RosSession("pytest_effects", domain=DOMAIN, call_timeout_s=20.0)
         self.tap = Tap(self.s.node)
         self.s.subscribe("events", self._on_event)
         self.s.subscribe("plant_clock", self._on_clock)
@@ -153,7 +153,7 @@ class Rig:
     # ---------------------------------------------------------------- parameters
     def set(self, node: str, name: str, value) -> None:
         """Set through the real SetParameters service (asserting it was accepted)."""
-        ok, reason = self.s.set_param(node, name, value, timeout=20.0)
+        ok, reason = self.s.set_param(node, name, value)
         assert ok, f"{node} {name} := {value!r} refused: {reason}"
         self.set_values.append((node, name, value))
         if value == self.defaults[node][name]:

@@ -151,7 +151,7 @@ def test_late_command_event_holds_a_real_faults_switch(nodes, probe):
     n_active = len(active_names(probe))
     pub.publish(String(data='{"kind": "late_command", "t_s": 0.0, "late_s": 1.5}'))
     t_event = probe.t_sim
-    ok, why = probe.s.set_param("/plant_sim", "delay_s", 0.0015, timeout=20.0)
+    ok, why = probe.s.set_param("/plant_sim", "delay_s", 0.0015)
     assert ok, why
     wait_for(lambda: "K" in active_names(probe)[n_active:], 20.0, "the switch to K after the hold")
     t_switch_wall = time.time()

@@ -45,9 +45,9 @@ def test_delay_fault_switches_to_k_and_oscillation_decays(nodes, probe):
     # switch-back probes K0 after 5 s, and is tested offline on every sweep cell)
     start_pair(nodes, ctl_args=("-p", "rule:=latched"))
     probe.wait_sim(1.0, timeout=60, procs=nodes)
-    ok, reason = probe.s.set_param("/plant_sim", "delay_s", 0.0015, timeout=20.0)
+    ok, reason = probe.s.set_param("/plant_sim", "delay_s", 0.0015)
     assert ok, reason
-    assert probe.s.get_params("/plant_sim", ["delay_s"], timeout=20.0)["delay_s"] == 0.0015
+    assert probe.s.get_params("/plant_sim", ["delay_s"])["delay_s"] == 0.0015
     t_f = fault_time(probe, "delay_s")
     assert t_f >= 1.0
     probe.wait_sim(t_f + 4.0, timeout=90, procs=nodes)
@@ -82,7 +82,7 @@ def test_delay_fault_switches_to_k_and_oscillation_decays(nodes, probe):
 def test_mass_fault_keeps_ball_levitated(nodes, probe):
     start_pair(nodes)
     probe.wait_sim(0.5, timeout=60, procs=nodes)
-    ok, reason = probe.s.set_param("/plant_sim", "mass_kg", 0.197, timeout=20.0)
+    ok, reason = probe.s.set_param("/plant_sim", "mass_kg", 0.197)
     assert ok, reason
     t_f = fault_time(probe, "mass_kg")
     assert t_f >= 0.5
@@ -174,9 +174,9 @@ def test_diagnostics_timers_and_parameter_services_under_executor(nodes, probe, 
     start_pair(nodes, plant_args=("-p", "timing:=realtime", "-p", "true_state_every:=20"),
                executor=executor)
     probe.wait_sim(0.5, timeout=60, procs=nodes)
-    ok, reason = probe.s.set_param("/controller", "reference_m", 0.0005, timeout=20.0)
+    ok, reason = probe.s.set_param("/controller", "reference_m", 0.0005)
     assert ok, reason
-    assert probe.s.get_params("/controller", ["reference_m"], timeout=20.0)["reference_m"] == 0.0005
+    assert probe.s.get_params("/controller", ["reference_m"])["reference_m"] == 0.0005
     end = time.monotonic() + 15
     # a full diagnostics period with the loop running (not one that straddles the start)
     while (min(len(probe.diag.get(n, [])) for n in ("/plant_sim", "/controller")) < 3

@@ -92,14 +92,14 @@ def test_invalid_parameters_refused_with_reason_and_old_value_kept(nodes, probe)
     for node, specs, spot in (("/plant_sim", plant_specs(), PLANT_BAD),
                               ("/controller", controller_specs(load_threshold()), CTL_BAD)):
         names = [sp.name for sp in specs]
-        before = probe.s.get_params(node, names, timeout=20.0)
+        before = probe.s.get_params(node, names)
         for sp in specs:
             if sp.read_only:
                 cases = [("read-only", sp.default)]
             else:
                 cases = bad_values(sp)
             for cls, value in cases:
-                ok, reason = probe.s.set_param(node, sp.name, value, timeout=20.0)
+                ok, reason = probe.s.set_param(node, sp.name, value)
                 what = f"{node} {sp.name} = {value!r} ({cls})"
                 assert not ok, f"{what} was accepted"
                 assert sp.name in reason, f"{what}: name not in {reason!r}"
@@ -111,23 +111,23 @@ def test_invalid_parameters_refused_with_reason_and_old_value_kept(nodes, probe)
                 if cls.startswith("wrong type"):
                     assert f"got type {type(value).__name__}" in reason, f"{what}: {reason!r}"
             tried[(node, sp.name)] = len(cases)
-            assert probe.s.get_params(node, [sp.name], timeout=20.0) == {sp.name: before[sp.name]}, \
+            assert probe.s.get_params(node, [sp.name]) == {sp.name: before[sp.name]}, \
                 f"{node} {sp.name} changed after refusals"
         # the hand-written spot checks pin the exact wording of a few reasons
         for name, value, must in spot:
-            ok, reason = probe.s.set_param(node, name, value, timeout=20.0)
+            ok, reason = probe.s.set_param(node, name, value)
             assert not ok, f"{node} {name} = {value!r} was accepted"
             for m in must:
                 assert m in reason, f"{node} {name}={value!r}: {m!r} not in reason {reason!r}"
-        assert probe.s.get_params(node, names, timeout=20.0) == before, f"{node}: refused values changed parameters"
+        assert probe.s.get_params(node, names) == before, f"{node}: refused values changed parameters"
     runtime = sum(n for (node, name), n in tried.items() if n > 1)
     print(f"parameter matrix: {len(tried)} parameters, {sum(tried.values())} refused values "
           f"({runtime} on runtime parameters)")
     # the same path accepts a valid value, and the nodes are still running
-    ok, reason = probe.s.set_param("/controller", "mode", "k0", timeout=20.0)
+    ok, reason = probe.s.set_param("/controller", "mode", "k0")
     assert ok, reason
-    assert probe.s.get_params("/controller", ["mode"], timeout=20.0)["mode"] == "k0"
-    ok, reason = probe.s.set_param("/plant_sim", "noise_std_m", 1e-6, timeout=20.0)
+    assert probe.s.get_params("/controller", ["mode"])["mode"] == "k0"
+    ok, reason = probe.s.set_param("/plant_sim", "noise_std_m", 1e-6)
     assert ok, reason
     nodes.alive()
 

@@ -127,7 +127,7 @@ def test_detector_residual_ignores_the_energy_and_combined_uses_it(rig):
     'combined' (|r| > J_th or energy > E_th) switches at once, cause 'energy'. Catches: the
     detector ignored either way."""
     k0 = rig.reset(settle_s=0.1)
-    e_th = rig.s.get_params("/controller", ["energy_threshold"], timeout=20.0)["energy_threshold"]  # calibrated
+    e_th = rig.s.get_params("/controller", ["energy_threshold"])["energy_threshold"]  # calibrated
     rig.set("/controller", "threshold", 1e-2)
     rig.set("/controller", "detector", "residual")
     n0 = rig.n_diag("/controller")

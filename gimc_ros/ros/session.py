@@ -38,7 +38,8 @@ class RosSession:
     (``spin=False``: none; the service helpers spin in the caller, subscriptions get nothing);
     blocking helpers for the parameter services and for subscriptions. Usable by tests too."""
 
-    def __init__(self, name: str = "gimc_cli", domain: int | None = None, spin: bool = True):
+    def __init__(self, name: str = "gimc_cli", domain: int | None = None, spin: bool = True,
+                 call_timeout_s: float = 5.0):
         import rclpy
         from rcl_interfaces.srv import DescribeParameters, GetParameters, SetParameters  # noqa: F401
         from rclpy.executors import SingleThreadedExecutor
@@ -66,6 +67,7 @@ class RosSession:
         if spin:
             self._thread.start()
         self._clients = {}
+        self.call_timeout_s = call_timeout_s  #: a service call's bound when the caller gives none
 
     def _spin(self):
         from rclpy.executors import ExternalShutdownException
@@ -108,7 +110,8 @@ class RosSession:
             self._clients[key] = self.node.create_client(srv_type, name)
         return self._clients[key]
 
-    def call(self, srv_type, name: str, request, timeout: float = 5.0):
+    def call(self, srv_type, name: str, request, timeout: float | None = None):
+        timeout = self.call_timeout_s if timeout is None else timeout
         cli = self._client(srv_type, name)
         if not cli.wait_for_service(timeout_sec=timeout):
             raise TimeoutError(f"service {name} not available after {timeout} s")
@@ -136,7 +139,7 @@ class RosSession:
     def _target(node: str) -> str:
         return node if node.startswith("/") else "/" + node
 
-    def get_params(self, node: str, names: list[str], timeout: float = 5.0) -> dict:
+    def get_params(self, node: str, names: list[str], timeout: float | None = None) -> dict:
         from rcl_interfaces.srv import GetParameters
         from rclpy.parameter import parameter_value_to_python
 
@@ -151,14 +154,14 @@ class RosSession:
             out[n] = parameter_value_to_python(v)
         return out
 
-    def describe(self, node: str, name: str, timeout: float = 5.0):
+    def describe(self, node: str, name: str, timeout: float | None = None):
         from rcl_interfaces.srv import DescribeParameters
 
         res = self.call(DescribeParameters, self._target(node) + "/describe_parameters",
                         DescribeParameters.Request(names=[name]), timeout)
         return res.descriptors[0] if res.descriptors else None
 
-    def set_param(self, node: str, name: str, value, timeout: float = 5.0) -> tuple[bool, str]:
+    def set_param(self, node: str, name: str, value, timeout: float | None = None) -> tuple[bool, str]:
         """Set one parameter with its Python value (float/int/str/bool) -> (accepted, reason)."""
         from rcl_interfaces.srv import SetParameters
         from rclpy.parameter import Parameter
